@@ -1,0 +1,413 @@
+//! The robohitch bus: iceoryx2 publish/subscribe with event wake-ups.
+//!
+//! - [`Bus::open`] creates a node under the process set's isolated iceoryx2 config (prefix + root
+//!   path from `[bus]`), cleans up resources of dead nodes first, and installs iceoryx2's
+//!   SIGTERM/SIGINT handling.
+//! - [`Bus::publisher`] / [`Bus::subscriber`] open one topic: a pub/sub service carrying exactly one
+//!   [`Message`] type and an event service of the same name. Opening a topic whose existing
+//!   service carries another type (e.g. `RgbdFrameV2` against our `RgbdFrameV1`) fails with
+//!   [`TopicOpenError::TypeMismatch`] naming both.
+//! - Publishers stamp `seq`, `t_publish_ns`, `source` and `schema_version`; the caller only fills
+//!   the payload and `t_capture_ns`. Samples are overwritten oldest-first when a subscriber lags
+//!   (`enable_safe_overflow`): a publisher never blocks on a slow reader.
+//! - [`Bus::shutdown_requested`] is iceoryx2's termination request, latched.
+
+use core::fmt;
+use core::mem::MaybeUninit;
+use core::time::Duration;
+use iceoryx2::port::publisher::Publisher as IoxPublisher;
+use iceoryx2::port::subscriber::Subscriber as IoxSubscriber;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::listener::Listener;
+use iceoryx2::prelude::*;
+use iceoryx2::sample::Sample;
+use iceoryx2_bb_posix::signal::SignalHandler;
+use rt_config::clock::monotonic_ns;
+use rt_config::BusConfig;
+use shared_types::{Message, ProcessId, SCHEMA_VERSION};
+use std::sync::atomic::{AtomicBool, Ordering};
+use thiserror::Error;
+
+pub use shared_types;
+
+/// Most processes that may share one topic.
+const MAX_SUBSCRIBERS: usize = 16;
+const MAX_NODES: usize = 32;
+
+#[derive(Debug, Error)]
+pub enum BusOpenError {
+    #[error("invalid bus setting {what}: {detail}")]
+    InvalidSetting { what: &'static str, detail: String },
+    #[error("cannot create bus directory {path}: {source}")]
+    Directory { path: String, source: std::io::Error },
+    #[error("cannot create iceoryx2 node {name}: {detail}")]
+    Node { name: String, detail: String },
+}
+
+#[derive(Debug, Error)]
+pub enum TopicOpenError {
+    #[error("invalid topic name {topic:?}: {detail}")]
+    InvalidName { topic: String, detail: String },
+    #[error("topic {topic} carries {found}, but this process expects {expected}")]
+    TypeMismatch { topic: String, expected: &'static str, found: String },
+    #[error("cannot open topic {topic}: {detail}")]
+    Service { topic: String, detail: String },
+    #[error("cannot create {port} on topic {topic}: {detail}")]
+    Port { topic: String, port: &'static str, detail: String },
+}
+
+#[derive(Debug, Error)]
+pub enum PublishError {
+    #[error("cannot loan a sample on {topic}: {detail}")]
+    Loan { topic: &'static str, detail: &'static str },
+    #[error("cannot send on {topic}: {detail}")]
+    Send { topic: &'static str, detail: &'static str },
+}
+
+#[derive(Debug, Error)]
+pub enum ReceiveError {
+    #[error("cannot receive on {topic}: {detail}")]
+    Receive { topic: &'static str, detail: &'static str },
+}
+
+#[derive(Debug, Error)]
+pub enum WaitError {
+    #[error("cannot wait on {topic}: {detail}")]
+    Wait { topic: &'static str, detail: &'static str },
+}
+
+static SHUTDOWN: AtomicBool = AtomicBool::new(false);
+
+/// True once SIGTERM or SIGINT arrived (iceoryx2's termination request), latched: iceoryx2's
+/// signal handler reports a signal once, and several loops may ask.
+pub fn shutdown_requested() -> bool {
+    if SHUTDOWN.load(Ordering::Relaxed) {
+        return true;
+    }
+    if SignalHandler::termination_requested() {
+        SHUTDOWN.store(true, Ordering::Relaxed);
+        return true;
+    }
+    false
+}
+
+/// Ask this process's loops to stop (as a signal would), e.g. after a `--duration-s` elapsed.
+pub fn request_shutdown() {
+    SHUTDOWN.store(true, Ordering::Relaxed);
+}
+
+/// The iceoryx2 config of a process set: same prefix and root path in every process of it.
+pub fn iceoryx_config(cfg: &BusConfig) -> Result<iceoryx2::config::Config, BusOpenError> {
+    let mut config = iceoryx2::config::Config::default();
+    config.global.prefix = FileName::new(cfg.prefix.as_bytes())
+        .map_err(|e| BusOpenError::InvalidSetting { what: "bus.prefix", detail: format!("{e:?}") })?;
+    let root = cfg.root_path.to_str().ok_or_else(|| BusOpenError::InvalidSetting {
+        what: "bus.root_path",
+        detail: "not UTF-8".into(),
+    })?;
+    // iceoryx2 appends names to the root path directly: keep the trailing separator.
+    let root = if root.ends_with('/') { root.to_string() } else { format!("{root}/") };
+    let path = Path::new(root.as_bytes())
+        .map_err(|e| BusOpenError::InvalidSetting { what: "bus.root_path", detail: format!("{e:?}") })?;
+    config.global.set_root_path(&path);
+    Ok(config)
+}
+
+/// One process's connection to the bus.
+pub struct Bus {
+    node: Node<ipc::Service>,
+    config: iceoryx2::config::Config,
+    source: ProcessId,
+    dead_nodes_cleaned: u64,
+}
+
+impl fmt::Debug for Bus {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("Bus").field("node", &self.node.name()).field("source", &self.source).finish()
+    }
+}
+
+impl Bus {
+    /// Opens the bus as `node_name`, publishing with `source` in every header.
+    pub fn open(cfg: &BusConfig, node_name: &str, source: ProcessId) -> Result<Bus, BusOpenError> {
+        let config = iceoryx_config(cfg)?;
+        std::fs::create_dir_all(&cfg.root_path).map_err(|source| BusOpenError::Directory {
+            path: cfg.root_path.display().to_string(),
+            source,
+        })?;
+        let name = NodeName::new(node_name)
+            .map_err(|e| BusOpenError::InvalidSetting { what: "node name", detail: format!("{e:?}") })?;
+        let node = NodeBuilder::new()
+            .name(&name)
+            .config(&config)
+            .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
+            .create::<ipc::Service>()
+            .map_err(|e| BusOpenError::Node { name: node_name.to_string(), detail: format!("{e:?}") })?;
+        // Resources of processes that were killed (kill -9, OOM, crash) would otherwise linger
+        // until someone opens their services; clean them before this process starts using them.
+        let cleaned = node.try_cleanup_dead_nodes();
+        // Installs iceoryx2's SIGTERM/SIGINT handler now rather than lazily on the first wait.
+        let _ = SignalHandler::termination_requested();
+        Ok(Bus { node, config, source, dead_nodes_cleaned: cleaned.cleanups })
+    }
+
+    pub fn node(&self) -> &Node<ipc::Service> {
+        &self.node
+    }
+
+    pub fn iceoryx_config(&self) -> &iceoryx2::config::Config {
+        &self.config
+    }
+
+    /// Dead nodes whose resources were removed when this bus was opened.
+    pub fn dead_nodes_cleaned(&self) -> u64 {
+        self.dead_nodes_cleaned
+    }
+
+    /// Removes resources of nodes that died since; call periodically in supervisors.
+    pub fn cleanup_dead_nodes(&self) -> u64 {
+        self.node.try_cleanup_dead_nodes().cleanups
+    }
+
+    pub fn shutdown_requested(&self) -> bool {
+        shutdown_requested()
+    }
+
+    fn service_name(topic: &str) -> Result<ServiceName, TopicOpenError> {
+        ServiceName::new(topic)
+            .map_err(|e| TopicOpenError::InvalidName { topic: topic.to_string(), detail: format!("{e:?}") })
+    }
+
+    /// Refuses early, with both names, when the topic exists with another payload type.
+    fn check_existing_type<T: Message>(&self, name: &ServiceName, topic: &str) -> Result<(), TopicOpenError> {
+        let details = <ipc::Service as iceoryx2::service::Service>::details(
+            name,
+            &self.config,
+            iceoryx2::service::messaging_pattern::MessagingPattern::PublishSubscribe,
+        );
+        if let Ok(Some(d)) = details {
+            let found = d.static_details.publish_subscribe().message_type_details().payload.type_name().to_string();
+            if found != T::TYPE_NAME {
+                return Err(TopicOpenError::TypeMismatch { topic: topic.to_string(), expected: T::TYPE_NAME, found });
+            }
+        }
+        Ok(())
+    }
+
+    fn open_service<T: Message>(
+        &self,
+        topic: &str,
+    ) -> Result<(PortFactoryPubSub<T>, iceoryx2::service::port_factory::event::PortFactory<ipc::Service>), TopicOpenError>
+    {
+        let name = Self::service_name(topic)?;
+        self.check_existing_type::<T>(&name, topic)?;
+        let pubsub = self
+            .node
+            .service_builder(&name)
+            .publish_subscribe::<T>()
+            .enable_safe_overflow(true)
+            .history_size(0)
+            .subscriber_max_buffer_size(T::SUBSCRIBER_BUFFER)
+            .subscriber_max_borrowed_samples(2)
+            .max_publishers(T::MAX_PUBLISHERS)
+            .max_subscribers(MAX_SUBSCRIBERS)
+            .max_nodes(MAX_NODES)
+            .open_or_create()
+            .map_err(|e| {
+                // A racing creator with another type shows up here rather than in the pre-check.
+                if let Err(mismatch) = self.check_existing_type::<T>(&name, topic) {
+                    return mismatch;
+                }
+                TopicOpenError::Service { topic: topic.to_string(), detail: format!("{e:?}") }
+            })?;
+        let event = self
+            .node
+            .service_builder(&name)
+            .event()
+            .max_notifiers(T::MAX_PUBLISHERS.max(2))
+            .max_listeners(MAX_SUBSCRIBERS)
+            .max_nodes(MAX_NODES)
+            .open_or_create()
+            .map_err(|e| TopicOpenError::Service { topic: format!("{topic} (event)"), detail: format!("{e:?}") })?;
+        Ok((pubsub, event))
+    }
+
+    /// Publisher of `T` on `topic`.
+    pub fn publisher<T: Message>(&self, topic: &'static str) -> Result<Publisher<T>, TopicOpenError> {
+        let (pubsub, event) = self.open_service::<T>(topic)?;
+        let port = |port: &'static str, e: String| TopicOpenError::Port { topic: topic.to_string(), port, detail: e };
+        let publisher = pubsub
+            .publisher_builder()
+            .max_loaned_samples(2)
+            .create()
+            .map_err(|e| port("publisher", format!("{e:?}")))?;
+        let notifier = event.notifier_builder().create().map_err(|e| port("notifier", format!("{e:?}")))?;
+        Ok(Publisher { topic, publisher, notifier, seq: 0, source: self.source as u32 })
+    }
+
+    /// Subscriber of `T` on `topic`, with a listener to sleep on until a publisher sends.
+    pub fn subscriber<T: Message>(&self, topic: &'static str) -> Result<Subscriber<T>, TopicOpenError> {
+        let (pubsub, event) = self.open_service::<T>(topic)?;
+        let port = |port: &'static str, e: String| TopicOpenError::Port { topic: topic.to_string(), port, detail: e };
+        let subscriber = pubsub.subscriber_builder().create().map_err(|e| port("subscriber", format!("{e:?}")))?;
+        let listener = event.listener_builder().create().map_err(|e| port("listener", format!("{e:?}")))?;
+        Ok(Subscriber { topic, subscriber, listener })
+    }
+}
+
+type PortFactoryPubSub<T> = iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, T, ()>;
+
+/// Publishing side of one topic.
+pub struct Publisher<T: Message> {
+    topic: &'static str,
+    publisher: IoxPublisher<ipc::Service, T, ()>,
+    notifier: Notifier<ipc::Service>,
+    seq: u64,
+    source: u32,
+}
+
+impl<T: Message> fmt::Debug for Publisher<T> {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("Publisher").field("topic", &self.topic).field("seq", &self.seq).finish()
+    }
+}
+
+impl<T: Message> Publisher<T> {
+    pub fn topic(&self) -> &'static str {
+        self.topic
+    }
+
+    /// Seq of the last message sent (0 = none yet).
+    pub fn last_seq(&self) -> u64 {
+        self.seq
+    }
+
+    /// Continue numbering after `seq` (a restarted process that persisted its last seq).
+    pub fn resume_after(&mut self, seq: u64) {
+        self.seq = self.seq.max(seq);
+    }
+
+    /// Loans a zero-initialised sample in shared memory, lets `fill` write it in place, stamps
+    /// the header and sends it. Returns the seq. No heap allocation.
+    pub fn publish(&mut self, fill: impl FnOnce(&mut T)) -> Result<u64, PublishError> {
+        let mut sample = self
+            .publisher
+            .loan_uninit()
+            .map_err(|_| PublishError::Loan { topic: self.topic, detail: "no free sample (too many loans)" })?;
+        // SAFETY: `Message` guarantees the all-zero bit pattern is a valid T.
+        let sample = unsafe {
+            core::ptr::write_bytes(sample.payload_mut().as_mut_ptr(), 0, 1);
+            sample.assume_init()
+        };
+        self.finish(sample, fill)
+    }
+
+    /// Like [`publish`](Self::publish) but without zeroing: `fill` must initialise *every* field
+    /// of the payload (used for 1.5 MB frames that are overwritten completely anyway).
+    ///
+    /// # Safety
+    /// After `fill` returns, every field of the `MaybeUninit<T>` must be initialised.
+    pub unsafe fn publish_uninit(&mut self, fill: impl FnOnce(&mut MaybeUninit<T>)) -> Result<u64, PublishError> {
+        let mut sample = self
+            .publisher
+            .loan_uninit()
+            .map_err(|_| PublishError::Loan { topic: self.topic, detail: "no free sample (too many loans)" })?;
+        fill(sample.payload_mut());
+        // SAFETY: guaranteed by the caller.
+        let sample = unsafe { sample.assume_init() };
+        self.finish(sample, |_| {})
+    }
+
+    fn finish(
+        &mut self,
+        mut sample: iceoryx2::sample_mut::SampleMut<ipc::Service, T, ()>,
+        fill: impl FnOnce(&mut T),
+    ) -> Result<u64, PublishError> {
+        fill(sample.payload_mut());
+        let seq = self.seq + 1;
+        let h = sample.payload_mut().header_mut();
+        h.seq = seq;
+        h.source = self.source;
+        h.schema_version = SCHEMA_VERSION;
+        h.t_publish_ns = monotonic_ns();
+        sample.send().map_err(|_| PublishError::Send { topic: self.topic, detail: "send failed" })?;
+        self.seq = seq;
+        // A failed wake-up only delays a reader until its next timeout; the sample is out.
+        let _ = self.notifier.notify();
+        Ok(seq)
+    }
+}
+
+/// Subscribing side of one topic.
+pub struct Subscriber<T: Message> {
+    topic: &'static str,
+    subscriber: IoxSubscriber<ipc::Service, T, ()>,
+    listener: Listener<ipc::Service>,
+}
+
+impl<T: Message> fmt::Debug for Subscriber<T> {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("Subscriber").field("topic", &self.topic).finish()
+    }
+}
+
+/// A received message, borrowed from shared memory until dropped.
+pub type Received<T> = Sample<ipc::Service, T, ()>;
+
+impl<T: Message> Subscriber<T> {
+    pub fn topic(&self) -> &'static str {
+        self.topic
+    }
+
+    /// Next buffered message, oldest first, without waiting.
+    pub fn receive(&self) -> Result<Option<Received<T>>, ReceiveError> {
+        self.subscriber
+            .receive()
+            .map_err(|_| ReceiveError::Receive { topic: self.topic, detail: "receive failed" })
+    }
+
+    /// The newest buffered message, dropping older ones (for consumers that only want fresh data).
+    pub fn receive_latest(&self) -> Result<Option<Received<T>>, ReceiveError> {
+        let mut latest = None;
+        while let Some(s) = self.receive()? {
+            latest = Some(s);
+        }
+        Ok(latest)
+    }
+
+    /// Sleeps until a publisher notifies or `timeout` passes; returns whether it was woken.
+    /// A signal (SIGTERM) also ends the wait early: check [`shutdown_requested`] after it.
+    pub fn wait(&self, timeout: Duration) -> Result<bool, WaitError> {
+        if self.subscriber.has_samples().unwrap_or(false) {
+            // Drain pending notifications so the next wait really sleeps.
+            let _ = self.listener.try_wait(|_| {});
+            return Ok(true);
+        }
+        match self.listener.timed_wait(|_| {}, timeout) {
+            Ok(n) => Ok(n > 0),
+            Err(iceoryx2::port::listener::ListenerWaitError::InterruptSignal) => Ok(false),
+            Err(_) => Err(WaitError::Wait { topic: self.topic, detail: "listener wait failed" }),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests;
+
+/// Isolated bus settings for tests: a unique prefix and a fresh root directory, so tests (and
+/// test binaries) run in parallel without seeing each other's services.
+pub mod testing {
+    use rt_config::BusConfig;
+    use std::sync::atomic::{AtomicU32, Ordering};
+
+    static COUNTER: AtomicU32 = AtomicU32::new(0);
+
+    pub fn isolated_bus_config(tag: &str) -> BusConfig {
+        let n = COUNTER.fetch_add(1, Ordering::Relaxed);
+        let pid = std::process::id();
+        let nanos = rt_config::clock::monotonic_ns() % 1_000_000;
+        let prefix: String = format!("rht{tag}{pid}x{n}x{nanos}_").chars().take(32).collect();
+        let root = std::env::temp_dir().join("robohitch-tests").join(&prefix).join("iox2");
+        BusConfig { prefix, root_path: root }
+    }
+}

@@ -1,0 +1,146 @@
+use super::*;
+use shared_types::{services, HeartbeatV1, KeypointSetV1, MsgHeader, RgbdFrameV1, Text64};
+use std::time::Instant;
+
+fn bus(tag: &str) -> (Bus, rt_config::BusConfig) {
+    let cfg = testing::isolated_bus_config(tag);
+    (Bus::open(&cfg, "test-node", ProcessId::Tool).unwrap(), cfg)
+}
+
+#[test]
+fn publish_stamps_header_and_subscriber_sees_it() {
+    let (bus, _) = bus("ps");
+    let sub = bus.subscriber::<HeartbeatV1>(services::HEARTBEAT).unwrap();
+    let mut publ = bus.publisher::<HeartbeatV1>(services::HEARTBEAT).unwrap();
+    for i in 0..3u64 {
+        let before = monotonic_ns();
+        let seq = publ
+            .publish(|m| {
+                m.header.t_capture_ns = 1000 + i;
+                m.pid = 42;
+                m.detail = Text64::new("hello");
+            })
+            .unwrap();
+        assert_eq!(seq, i + 1);
+        let s = sub.receive().unwrap().expect("sample");
+        let h: &MsgHeader = &s.header;
+        assert_eq!(h.seq, i + 1);
+        assert_eq!(h.t_capture_ns, 1000 + i);
+        assert!(h.t_publish_ns >= before);
+        assert_eq!(h.source_id(), ProcessId::Tool);
+        assert_eq!(h.schema_version, shared_types::SCHEMA_VERSION);
+        assert_eq!(s.pid, 42);
+        assert_eq!(s.detail.as_str(), "hello");
+    }
+    assert!(sub.receive().unwrap().is_none());
+}
+
+#[test]
+fn slow_subscriber_keeps_newest_and_publisher_never_blocks() {
+    let (bus, _) = bus("ov");
+    let sub = bus.subscriber::<KeypointSetV1>(services::KEYPOINTS).unwrap();
+    let mut publ = bus.publisher::<KeypointSetV1>(services::KEYPOINTS).unwrap();
+    let n = KeypointSetV1::SUBSCRIBER_BUFFER as u64 * 3;
+    for _ in 0..n {
+        publ.publish(|m| m.count = 1).unwrap();
+    }
+    let mut seqs = vec![];
+    while let Some(s) = sub.receive().unwrap() {
+        seqs.push(s.header.seq);
+    }
+    let want: Vec<u64> = (n - KeypointSetV1::SUBSCRIBER_BUFFER as u64 + 1..=n).collect();
+    assert_eq!(seqs, want);
+}
+
+#[test]
+fn big_frame_round_trips_in_place() {
+    let (bus, _) = bus("fr");
+    let sub = bus.subscriber::<RgbdFrameV1>(services::CAMERA_RGBD).unwrap();
+    let mut publ = bus.publisher::<RgbdFrameV1>(services::CAMERA_RGBD).unwrap();
+    publ.publish(|f| {
+        f.width_px = 640;
+        f.rgb[921_599] = 7;
+        f.depth[307_199] = 4000;
+    })
+    .unwrap();
+    let s = sub.receive().unwrap().unwrap();
+    assert_eq!(s.width_px, 640);
+    assert_eq!(s.rgb[921_599], 7);
+    assert_eq!(s.depth[307_199], 4000);
+    assert_eq!(s.rgb[0], 0, "publish() zero-initialises");
+}
+
+#[test]
+fn wait_wakes_on_publish_from_another_thread() {
+    let (bus, cfg) = bus("wk");
+    let sub = bus.subscriber::<HeartbeatV1>(services::HEARTBEAT).unwrap();
+    let t = std::thread::spawn(move || {
+        let bus2 = Bus::open(&cfg, "test-pub", ProcessId::Tool).unwrap();
+        let mut p = bus2.publisher::<HeartbeatV1>(services::HEARTBEAT).unwrap();
+        std::thread::sleep(Duration::from_millis(100));
+        p.publish(|m| m.pid = 9).unwrap();
+        std::thread::sleep(Duration::from_millis(200));
+    });
+    let start = Instant::now();
+    let mut got = None;
+    while start.elapsed() < Duration::from_secs(5) && got.is_none() {
+        sub.wait(Duration::from_secs(5)).unwrap();
+        got = sub.receive().unwrap().map(|s| s.pid);
+    }
+    assert_eq!(got, Some(9));
+    // Woken by the notification, not by the 5 s timeout.
+    assert!(start.elapsed() < Duration::from_secs(4));
+    t.join().unwrap();
+}
+
+/// A future version of the frame type, as another build of the project would publish it.
+#[repr(C)]
+#[derive(Debug, ZeroCopySend)]
+#[type_name("robohitch.RgbdFrameV2")]
+struct RgbdFrameV2 {
+    header: MsgHeader,
+    extra: u64,
+}
+unsafe impl Message for RgbdFrameV2 {
+    const TYPE_NAME: &'static str = "robohitch.RgbdFrameV2";
+    const SUBSCRIBER_BUFFER: usize = 4;
+    const MAX_PUBLISHERS: usize = 2;
+    fn header(&self) -> &MsgHeader {
+        &self.header
+    }
+    fn header_mut(&mut self) -> &mut MsgHeader {
+        &mut self.header
+    }
+}
+
+#[test]
+fn opening_a_topic_with_another_version_names_both() {
+    let (bus, _) = bus("vm");
+    let _v2 = bus.publisher::<RgbdFrameV2>(services::CAMERA_RGBD).unwrap();
+    let err = bus.subscriber::<RgbdFrameV1>(services::CAMERA_RGBD).unwrap_err();
+    let msg = err.to_string();
+    assert!(matches!(err, TopicOpenError::TypeMismatch { .. }), "{msg}");
+    assert!(msg.contains("robohitch.RgbdFrameV1") && msg.contains("robohitch.RgbdFrameV2"), "{msg}");
+    assert!(msg.contains(services::CAMERA_RGBD), "{msg}");
+}
+
+#[test]
+fn isolated_configs_do_not_see_each_other() {
+    let (a, _) = bus("ia");
+    let (b, _) = bus("ib");
+    let sub_b = b.subscriber::<HeartbeatV1>(services::HEARTBEAT).unwrap();
+    let mut pub_a = a.publisher::<HeartbeatV1>(services::HEARTBEAT).unwrap();
+    pub_a.publish(|m| m.pid = 1).unwrap();
+    assert!(sub_b.receive().unwrap().is_none());
+}
+
+#[test]
+fn bad_settings_are_clear_errors() {
+    let mut cfg = testing::isolated_bus_config("bs");
+    cfg.prefix = "a/b".into();
+    let e = Bus::open(&cfg, "x", ProcessId::Tool).unwrap_err().to_string();
+    assert!(e.contains("bus.prefix"), "{e}");
+    let (bus, _) = bus("bn");
+    let e = bus.subscriber::<HeartbeatV1>("").unwrap_err().to_string();
+    assert!(e.contains("invalid topic name"), "{e}");
+}

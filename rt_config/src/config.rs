@@ -1,0 +1,566 @@
+//! The one TOML file that configures the whole process set.
+//!
+//! Relative paths are resolved against the working directory of `hitch up` (the repository root
+//! in the README's commands); the launcher passes the absolute config path to its children and
+//! starts them in the same working directory.
+
+use serde::Deserialize;
+use std::path::{Path, PathBuf};
+use thiserror::Error;
+
+#[derive(Debug, Error)]
+pub enum ConfigError {
+    #[error("cannot read config {path}: {source}")]
+    Read { path: PathBuf, source: std::io::Error },
+    #[error("config {path}: {message}")]
+    Parse { path: PathBuf, message: String },
+    #[error("config {path}: key `{key}`: {message}")]
+    Invalid { path: PathBuf, key: String, message: String },
+}
+
+impl ConfigError {
+    /// The dotted key that is wrong, when known.
+    pub fn key(&self) -> Option<&str> {
+        match self {
+            ConfigError::Invalid { key, .. } => Some(key),
+            _ => None,
+        }
+    }
+}
+
+/// Whole-process-set configuration (`configs/sim.toml`, `configs/robot.toml`).
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct Config {
+    pub bus: BusConfig,
+    pub run: RunConfig,
+    #[serde(default)]
+    pub launcher: LauncherConfig,
+    pub capture: CaptureConfig,
+    #[serde(default)]
+    pub perception: PerceptionConfig,
+    #[serde(default)]
+    pub inference: InferenceConfig,
+    #[serde(default)]
+    pub servo: ServoConfig,
+}
+
+/// iceoryx2 isolation: every process of one set uses the same prefix and root path; tests use
+/// unique ones so they can run in parallel.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct BusConfig {
+    /// Prefix of every iceoryx2 resource (shared memory in /dev/shm starts with it).
+    pub prefix: String,
+    /// iceoryx2 root directory for node and service metadata (absolute).
+    pub root_path: PathBuf,
+}
+
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct RunConfig {
+    /// Base directory of run directories (`<dir>/<stamp>/`, `<dir>/latest`).
+    pub dir: PathBuf,
+    #[serde(default = "default_flush_ms")]
+    pub histogram_flush_ms: u64,
+    #[serde(default = "default_heartbeat_ms")]
+    pub heartbeat_period_ms: u64,
+}
+
+fn default_flush_ms() -> u64 {
+    1000
+}
+fn default_heartbeat_ms() -> u64 {
+    100
+}
+
+#[derive(Debug, Clone, Copy, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "kebab-case")]
+pub enum RestartMode {
+    Never,
+    OnFailure,
+    Always,
+}
+
+/// Restart policy of a supervised process (launcher now, systemd units later, same semantics:
+/// `on-failure` = restart after a non-zero exit or a signal, up to `max_restarts`, with an
+/// exponential back-off from `backoff_ms` capped at `backoff_max_ms`).
+#[derive(Debug, Clone, Copy, Deserialize, PartialEq, Eq)]
+#[serde(deny_unknown_fields)]
+pub struct RestartPolicy {
+    pub policy: RestartMode,
+    pub max_restarts: u32,
+    pub backoff_ms: u64,
+    pub backoff_max_ms: u64,
+}
+
+impl Default for RestartPolicy {
+    fn default() -> Self {
+        RestartPolicy { policy: RestartMode::OnFailure, max_restarts: 5, backoff_ms: 200, backoff_max_ms: 5000 }
+    }
+}
+
+impl RestartPolicy {
+    /// Delay before restart number `n` (1-based).
+    pub fn backoff_for(&self, n: u32) -> u64 {
+        let shift = n.saturating_sub(1).min(20);
+        self.backoff_ms.saturating_mul(1u64 << shift).min(self.backoff_max_ms)
+    }
+
+    /// Whether an exit (`success` = exit status 0) may be followed by restart number `n`.
+    pub fn should_restart(&self, success: bool, restarts_so_far: u32) -> bool {
+        let wanted = match self.policy {
+            RestartMode::Never => false,
+            RestartMode::OnFailure => !success,
+            RestartMode::Always => true,
+        };
+        wanted && restarts_so_far < self.max_restarts
+    }
+}
+
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct LauncherConfig {
+    /// Time between SIGTERM and SIGKILL for children at shutdown.
+    #[serde(default = "default_grace_ms")]
+    pub grace_period_ms: u64,
+    /// A process whose last heartbeat is older than this is reported unhealthy.
+    #[serde(default = "default_health_timeout_ms")]
+    pub health_timeout_ms: u64,
+    /// How often the launcher prints and writes the status of the set.
+    #[serde(default = "default_status_ms")]
+    pub status_period_ms: u64,
+    #[serde(default)]
+    pub restart: RestartPolicy,
+}
+
+fn default_grace_ms() -> u64 {
+    1500
+}
+fn default_health_timeout_ms() -> u64 {
+    1000
+}
+fn default_status_ms() -> u64 {
+    2000
+}
+
+impl Default for LauncherConfig {
+    fn default() -> Self {
+        LauncherConfig {
+            grace_period_ms: default_grace_ms(),
+            health_timeout_ms: default_health_timeout_ms(),
+            status_period_ms: default_status_ms(),
+            restart: RestartPolicy::default(),
+        }
+    }
+}
+
+/// Real-time settings of one process.
+#[derive(Debug, Clone, Default, Deserialize, PartialEq, Eq)]
+#[serde(deny_unknown_fields)]
+pub struct RtConfig {
+    /// 0 = SCHED_OTHER; 1..=99 = SCHED_FIFO priority.
+    #[serde(default)]
+    pub priority: i32,
+    /// CPUs to pin to (empty = no pinning).
+    #[serde(default)]
+    pub cpus: Vec<usize>,
+    /// `mlockall(MCL_CURRENT | MCL_FUTURE)` at start-up.
+    #[serde(default)]
+    pub lock_memory: bool,
+}
+
+#[derive(Debug, Clone, Copy, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "kebab-case")]
+pub enum CaptureSource {
+    /// Plays a recording from disk (`hitch record` writes them).
+    Replay,
+    /// Frames rendered by the simulated cell, over iceoryx2.
+    Sim,
+    /// Intel RealSense L515.
+    Realsense,
+}
+
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct ReplayConfig {
+    /// Recording directory (see docs/recording-format.md).
+    pub path: PathBuf,
+    /// Playback rate; frames are re-stamped with the replay's capture time.
+    #[serde(default = "default_replay_rate")]
+    pub rate_hz: f64,
+    /// Start again at the first frame after the last one.
+    #[serde(default)]
+    pub loop_playback: bool,
+}
+
+fn default_replay_rate() -> f64 {
+    15.0
+}
+
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct CaptureConfig {
+    #[serde(default = "yes")]
+    pub enabled: bool,
+    pub source: CaptureSource,
+    pub replay: Option<ReplayConfig>,
+    #[serde(default)]
+    pub rt: RtConfig,
+    pub restart: Option<RestartPolicy>,
+}
+
+fn yes() -> bool {
+    true
+}
+
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct PerceptionConfig {
+    #[serde(default = "yes")]
+    pub enabled: bool,
+    /// Also publish the segmented rope cloud as a slice.
+    #[serde(default)]
+    pub publish_cloud: bool,
+    #[serde(default)]
+    pub rt: RtConfig,
+    pub restart: Option<RestartPolicy>,
+}
+
+impl Default for PerceptionConfig {
+    fn default() -> Self {
+        PerceptionConfig { enabled: true, publish_cloud: false, rt: RtConfig::default(), restart: None }
+    }
+}
+
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct InferenceConfig {
+    #[serde(default = "yes")]
+    pub enabled: bool,
+    /// ONNX policy; absent file = the process reports "no model" and emits no executable action.
+    #[serde(default = "default_model_path")]
+    pub model_path: PathBuf,
+    /// `libonnxruntime.so` taken from the pinned PyPI wheel by scripts/setup.sh.
+    #[serde(default = "default_ort_path")]
+    pub onnxruntime_library: PathBuf,
+    /// Keypoint sets older than this (since capture) are answered as invalid observations.
+    #[serde(default = "default_obs_age_ms")]
+    pub max_observation_age_ms: u64,
+    #[serde(default)]
+    pub rt: RtConfig,
+    pub restart: Option<RestartPolicy>,
+}
+
+fn default_model_path() -> PathBuf {
+    PathBuf::from("models/robohitch_policy.onnx")
+}
+fn default_ort_path() -> PathBuf {
+    PathBuf::from(".native/lib/libonnxruntime.so")
+}
+fn default_obs_age_ms() -> u64 {
+    2000
+}
+
+impl Default for InferenceConfig {
+    fn default() -> Self {
+        InferenceConfig {
+            enabled: true,
+            model_path: default_model_path(),
+            onnxruntime_library: default_ort_path(),
+            max_observation_age_ms: default_obs_age_ms(),
+            rt: RtConfig::default(),
+            restart: None,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct ServoConfig {
+    #[serde(default = "yes")]
+    pub enabled: bool,
+    /// Control loop rate; e-Series controllers run RTDE at 500 Hz, CB3 at 125 Hz.
+    #[serde(default = "default_servo_rate")]
+    pub rate_hz: u32,
+    /// Controller address; `none` = no robot attached (the loop runs and reports "no robot").
+    #[serde(default = "default_robot_host")]
+    pub robot_host: String,
+    /// Command-source heartbeat timeout before a controlled stop.
+    #[serde(default = "default_hb_timeout_ms")]
+    pub heartbeat_timeout_ms: u64,
+    /// An action whose observation is older than this (since capture) is never executed.
+    #[serde(default = "default_obs_age_ms")]
+    pub max_observation_age_ms: u64,
+    /// How often the execution status is published when nothing changes.
+    #[serde(default = "default_status_period_ms")]
+    pub status_period_ms: u64,
+    #[serde(default)]
+    pub rt: RtConfig,
+    pub restart: Option<RestartPolicy>,
+}
+
+fn default_servo_rate() -> u32 {
+    500
+}
+fn default_robot_host() -> String {
+    "none".to_string()
+}
+fn default_hb_timeout_ms() -> u64 {
+    300
+}
+fn default_status_period_ms() -> u64 {
+    100
+}
+
+impl Default for ServoConfig {
+    fn default() -> Self {
+        ServoConfig {
+            enabled: true,
+            rate_hz: default_servo_rate(),
+            robot_host: default_robot_host(),
+            heartbeat_timeout_ms: default_hb_timeout_ms(),
+            max_observation_age_ms: default_obs_age_ms(),
+            status_period_ms: default_status_period_ms(),
+            rt: RtConfig::default(),
+            restart: None,
+        }
+    }
+}
+
+/// The processes of the set, in start order.
+pub const PROCESS_NAMES: [&str; 4] = ["capture", "perception", "inference", "servo"];
+
+impl Config {
+    /// Reads, parses and validates a config file.
+    pub fn load(path: &Path) -> Result<Config, ConfigError> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|source| ConfigError::Read { path: path.to_path_buf(), source })?;
+        Self::parse(&text, path)
+    }
+
+    /// Parses and validates TOML text; `path` is only used in messages.
+    pub fn parse(text: &str, path: &Path) -> Result<Config, ConfigError> {
+        let cfg: Config = toml::from_str(text)
+            .map_err(|e| ConfigError::Parse { path: path.to_path_buf(), message: e.to_string() })?;
+        cfg.validate().map_err(|(key, message)| ConfigError::Invalid {
+            path: path.to_path_buf(),
+            key,
+            message,
+        })?;
+        Ok(cfg)
+    }
+
+    /// Range and consistency checks. Returns the dotted key and what is wrong.
+    pub fn validate(&self) -> Result<(), (String, String)> {
+        let err = |k: &str, m: String| Err((k.to_string(), m));
+
+        let p = &self.bus.prefix;
+        if p.is_empty() || p.len() > 32 || !p.chars().all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-') {
+            return err("bus.prefix", format!("{p:?} must be 1..=32 characters of [A-Za-z0-9_-]"));
+        }
+        if !self.bus.root_path.is_absolute() {
+            return err("bus.root_path", format!("{} must be an absolute path", self.bus.root_path.display()));
+        }
+        if self.bus.root_path.as_os_str().len() > 200 {
+            return err("bus.root_path", "must be at most 200 bytes (socket paths are short)".into());
+        }
+        if self.run.dir.as_os_str().is_empty() {
+            return err("run.dir", "must not be empty".into());
+        }
+        in_range("run.histogram_flush_ms", self.run.histogram_flush_ms, 50, 60_000)?;
+        in_range("run.heartbeat_period_ms", self.run.heartbeat_period_ms, 10, 5_000)?;
+
+        let l = &self.launcher;
+        in_range("launcher.grace_period_ms", l.grace_period_ms, 100, 10_000)?;
+        in_range("launcher.health_timeout_ms", l.health_timeout_ms, self.run.heartbeat_period_ms * 2, 60_000)?;
+        in_range("launcher.status_period_ms", l.status_period_ms, 100, 600_000)?;
+        check_restart("launcher.restart", &l.restart)?;
+
+        let c = &self.capture;
+        check_rt("capture.rt", &c.rt)?;
+        if let Some(r) = &c.restart {
+            check_restart("capture.restart", r)?;
+        }
+        match (&c.source, &c.replay) {
+            (CaptureSource::Replay, None) => {
+                return err("capture.replay", "source = \"replay\" needs a [capture.replay] table with `path`".into())
+            }
+            (_, Some(r)) => {
+                if !(r.rate_hz.is_finite() && (0.1..=120.0).contains(&r.rate_hz)) {
+                    return err("capture.replay.rate_hz", format!("{} is outside 0.1..=120", r.rate_hz));
+                }
+                if r.path.as_os_str().is_empty() {
+                    return err("capture.replay.path", "must not be empty".into());
+                }
+            }
+            _ => {}
+        }
+
+        check_rt("perception.rt", &self.perception.rt)?;
+        if let Some(r) = &self.perception.restart {
+            check_restart("perception.restart", r)?;
+        }
+
+        let i = &self.inference;
+        check_rt("inference.rt", &i.rt)?;
+        if let Some(r) = &i.restart {
+            check_restart("inference.restart", r)?;
+        }
+        in_range("inference.max_observation_age_ms", i.max_observation_age_ms, 1, 60_000)?;
+
+        let s = &self.servo;
+        check_rt("servo.rt", &s.rt)?;
+        if let Some(r) = &s.restart {
+            check_restart("servo.restart", r)?;
+        }
+        if s.rate_hz != 125 && s.rate_hz != 500 {
+            return err("servo.rate_hz", format!("{} must be 500 (e-Series) or 125 (CB3)", s.rate_hz));
+        }
+        if s.robot_host.is_empty() {
+            return err("servo.robot_host", "must be a host name, an address, or \"none\"".into());
+        }
+        in_range("servo.heartbeat_timeout_ms", s.heartbeat_timeout_ms, 10, 5_000)?;
+        in_range("servo.max_observation_age_ms", s.max_observation_age_ms, 1, 60_000)?;
+        in_range("servo.status_period_ms", s.status_period_ms, 2, 10_000)?;
+        Ok(())
+    }
+
+    /// Restart policy in force for a process (its own, else the launcher's default).
+    pub fn restart_policy(&self, process: &str) -> RestartPolicy {
+        let own = match process {
+            "capture" => self.capture.restart,
+            "perception" => self.perception.restart,
+            "inference" => self.inference.restart,
+            "servo" => self.servo.restart,
+            _ => None,
+        };
+        own.unwrap_or(self.launcher.restart)
+    }
+
+    pub fn enabled(&self, process: &str) -> bool {
+        match process {
+            "capture" => self.capture.enabled,
+            "perception" => self.perception.enabled,
+            "inference" => self.inference.enabled,
+            "servo" => self.servo.enabled,
+            _ => false,
+        }
+    }
+}
+
+fn in_range(key: &str, v: u64, lo: u64, hi: u64) -> Result<(), (String, String)> {
+    if v < lo || v > hi {
+        return Err((key.to_string(), format!("{v} is outside {lo}..={hi}")));
+    }
+    Ok(())
+}
+
+fn check_rt(key: &str, rt: &RtConfig) -> Result<(), (String, String)> {
+    if !(0..=99).contains(&rt.priority) {
+        return Err((format!("{key}.priority"), format!("{} is outside 0..=99", rt.priority)));
+    }
+    if rt.cpus.iter().any(|&c| c >= 1024) {
+        return Err((format!("{key}.cpus"), "CPU indices must be < 1024".into()));
+    }
+    Ok(())
+}
+
+fn check_restart(key: &str, r: &RestartPolicy) -> Result<(), (String, String)> {
+    in_range(&format!("{key}.max_restarts"), r.max_restarts as u64, 0, 1000)?;
+    in_range(&format!("{key}.backoff_ms"), r.backoff_ms, 0, 600_000)?;
+    if r.backoff_max_ms < r.backoff_ms {
+        return Err((format!("{key}.backoff_max_ms"), "must be >= backoff_ms".into()));
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const GOOD: &str = r#"
+[bus]
+prefix = "rh_test_"
+root_path = "/tmp/robohitch-test/iox2"
+
+[run]
+dir = "runs"
+
+[capture]
+source = "replay"
+replay = { path = "runs/recordings/synthetic", rate_hz = 30.0 }
+
+[servo]
+rate_hz = 500
+"#;
+
+    fn parse(s: &str) -> Result<Config, ConfigError> {
+        Config::parse(s, Path::new("test.toml"))
+    }
+
+    #[test]
+    fn minimal_config_parses_with_defaults() {
+        let c = parse(GOOD).unwrap();
+        assert_eq!(c.servo.rate_hz, 500);
+        assert_eq!(c.servo.robot_host, "none");
+        assert_eq!(c.launcher.restart, RestartPolicy::default());
+        assert!(c.perception.enabled);
+        assert_eq!(c.restart_policy("servo"), RestartPolicy::default());
+    }
+
+    #[test]
+    fn shipped_configs_are_valid() {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+        for name in ["configs/sim.toml", "configs/robot.toml"] {
+            Config::load(&root.join(name)).unwrap_or_else(|e| panic!("{name}: {e}"));
+        }
+    }
+
+    #[test]
+    fn unknown_key_is_rejected_by_name() {
+        let bad = GOOD.replace("rate_hz = 500", "rate_hz = 500\nrate_hzz = 3");
+        let e = parse(&bad).unwrap_err().to_string();
+        assert!(e.contains("rate_hzz"), "{e}");
+        let bad = format!("{GOOD}\n[extra]\nx = 1\n");
+        let e = parse(&bad).unwrap_err().to_string();
+        assert!(e.contains("extra"), "{e}");
+    }
+
+    #[test]
+    fn out_of_range_is_rejected_by_key() {
+        let bad = GOOD.replace("rate_hz = 500", "rate_hz = 1000");
+        let e = parse(&bad).unwrap_err();
+        assert_eq!(e.key(), Some("servo.rate_hz"));
+        let bad = GOOD.replace("rate_hz = 30.0", "rate_hz = 0.0");
+        assert_eq!(parse(&bad).unwrap_err().key(), Some("capture.replay.rate_hz"));
+        let bad = GOOD.replace("/tmp/robohitch-test/iox2", "relative/iox2");
+        assert_eq!(parse(&bad).unwrap_err().key(), Some("bus.root_path"));
+        let bad = GOOD.replace("rh_test_", "bad prefix!");
+        assert_eq!(parse(&bad).unwrap_err().key(), Some("bus.prefix"));
+        let bad = format!("{GOOD}\n[servo.rt]\npriority = 120\n").replace("[servo]\nrate_hz = 500\n", "");
+        assert_eq!(parse(&bad).unwrap_err().key(), Some("servo.rt.priority"));
+    }
+
+    #[test]
+    fn replay_source_needs_replay_table() {
+        let bad = GOOD.replace("replay = { path = \"runs/recordings/synthetic\", rate_hz = 30.0 }", "");
+        assert_eq!(parse(&bad).unwrap_err().key(), Some("capture.replay"));
+    }
+
+    #[test]
+    fn restart_policy_semantics() {
+        let p = RestartPolicy { policy: RestartMode::OnFailure, max_restarts: 2, backoff_ms: 100, backoff_max_ms: 250 };
+        assert!(p.should_restart(false, 0));
+        assert!(p.should_restart(false, 1));
+        assert!(!p.should_restart(false, 2));
+        assert!(!p.should_restart(true, 0));
+        assert_eq!(p.backoff_for(1), 100);
+        assert_eq!(p.backoff_for(2), 200);
+        assert_eq!(p.backoff_for(3), 250);
+        let a = RestartPolicy { policy: RestartMode::Always, ..p };
+        assert!(a.should_restart(true, 0));
+        let n = RestartPolicy { policy: RestartMode::Never, ..p };
+        assert!(!n.should_restart(false, 0));
+    }
+}
