@@ -113,6 +113,72 @@ pub fn iceoryx_config(cfg: &BusConfig) -> Result<iceoryx2::config::Config, BusOp
     Ok(config)
 }
 
+/// Alive and dead nodes of a process set's iceoryx2 domain.
+pub fn domain_nodes(cfg: &BusConfig) -> Result<(usize, usize), BusOpenError> {
+    let config = iceoryx_config(cfg)?;
+    let (mut alive, mut dead) = (0, 0);
+    let listed = Node::<ipc::Service>::list(&config, |state| {
+        match state {
+            NodeState::Alive(_) => alive += 1,
+            NodeState::Dead(_) => dead += 1,
+            _ => {}
+        }
+        CallbackProgression::Continue
+    });
+    // A domain that was never used has no node directory yet: that is zero nodes.
+    if listed.is_err() && !cfg.root_path.join("nodes").exists() {
+        return Ok((0, 0));
+    }
+    listed.map_err(|e| BusOpenError::Node { name: "list".into(), detail: format!("{e:?}") })?;
+    Ok((alive, dead))
+}
+
+/// Removes what a finished process set leaves in shared memory: dead nodes' resources and the
+/// domain's persistent management segment (a node counter iceoryx2 keeps per prefix). Does
+/// nothing and returns false while any node of the domain is alive.
+pub fn remove_idle_domain(cfg: &BusConfig) -> Result<bool, BusOpenError> {
+    let config = iceoryx_config(cfg)?;
+    let mut alive = 0;
+    let _ = Node::<ipc::Service>::list(&config, |state| {
+        match state {
+            NodeState::Alive(_) => alive += 1,
+            NodeState::Dead(view) => {
+                let _ = view.try_remove_stale_resources();
+            }
+            _ => {}
+        }
+        CallbackProgression::Continue
+    });
+    if alive > 0 {
+        return Ok(false);
+    }
+    // SAFETY: no node of this domain is alive, so no process uses the segment.
+    let removed = unsafe { iceoryx2::testing::remove_global_mgmt_segment::<ipc::Service>(&config) };
+    removed.map_err(|e| BusOpenError::Node { name: "domain".into(), detail: format!("{e:?}") })
+}
+
+/// Files a process set's domain has in shared memory and its root directory (for leak checks).
+pub fn domain_files(cfg: &BusConfig) -> Vec<String> {
+    let mut out = Vec::new();
+    if let Ok(entries) = std::fs::read_dir("/dev/shm") {
+        for e in entries.flatten() {
+            let name = e.file_name().to_string_lossy().to_string();
+            if name.starts_with(&cfg.prefix) {
+                out.push(format!("/dev/shm/{name}"));
+            }
+        }
+    }
+    for sub in ["nodes", "services"] {
+        if let Ok(entries) = std::fs::read_dir(cfg.root_path.join(sub)) {
+            for e in entries.flatten() {
+                out.push(e.path().display().to_string());
+            }
+        }
+    }
+    out.sort();
+    out
+}
+
 /// One process's connection to the bus.
 pub struct Bus {
     node: Node<ipc::Service>,
@@ -409,5 +475,27 @@ pub mod testing {
         let prefix: String = format!("rht{tag}{pid}x{n}x{nanos}_").chars().take(32).collect();
         let root = std::env::temp_dir().join("robohitch-tests").join(&prefix).join("iox2");
         BusConfig { prefix, root_path: root }
+    }
+
+    /// An isolated domain that removes its shared memory and directories when dropped (drop it
+    /// after every node of the test).
+    #[derive(Debug)]
+    pub struct TestDomain {
+        pub cfg: BusConfig,
+    }
+
+    impl TestDomain {
+        pub fn new(tag: &str) -> TestDomain {
+            TestDomain { cfg: isolated_bus_config(tag) }
+        }
+    }
+
+    impl Drop for TestDomain {
+        fn drop(&mut self) {
+            let _ = crate::remove_idle_domain(&self.cfg);
+            if let Some(dir) = self.cfg.root_path.parent() {
+                let _ = std::fs::remove_dir_all(dir);
+            }
+        }
     }
 }

@@ -2,14 +2,16 @@ use super::*;
 use shared_types::{services, HeartbeatV1, KeypointSetV1, MsgHeader, RgbdFrameV1, Text64};
 use std::time::Instant;
 
-fn bus(tag: &str) -> (Bus, rt_config::BusConfig) {
-    let cfg = testing::isolated_bus_config(tag);
-    (Bus::open(&cfg, "test-node", ProcessId::Tool).unwrap(), cfg)
+/// Domain first: locals drop in reverse order, so the bus goes before its domain is removed.
+fn bus(tag: &str) -> (testing::TestDomain, Bus) {
+    let d = testing::TestDomain::new(tag);
+    let b = Bus::open(&d.cfg, "test-node", ProcessId::Tool).unwrap();
+    (d, b)
 }
 
 #[test]
 fn publish_stamps_header_and_subscriber_sees_it() {
-    let (bus, _) = bus("ps");
+    let (_domain, bus) = bus("ps");
     let sub = bus.subscriber::<HeartbeatV1>(services::HEARTBEAT).unwrap();
     let mut publ = bus.publisher::<HeartbeatV1>(services::HEARTBEAT).unwrap();
     for i in 0..3u64 {
@@ -37,7 +39,7 @@ fn publish_stamps_header_and_subscriber_sees_it() {
 
 #[test]
 fn slow_subscriber_keeps_newest_and_publisher_never_blocks() {
-    let (bus, _) = bus("ov");
+    let (_domain, bus) = bus("ov");
     let sub = bus.subscriber::<KeypointSetV1>(services::KEYPOINTS).unwrap();
     let mut publ = bus.publisher::<KeypointSetV1>(services::KEYPOINTS).unwrap();
     let n = KeypointSetV1::SUBSCRIBER_BUFFER as u64 * 3;
@@ -54,7 +56,7 @@ fn slow_subscriber_keeps_newest_and_publisher_never_blocks() {
 
 #[test]
 fn big_frame_round_trips_in_place() {
-    let (bus, _) = bus("fr");
+    let (_domain, bus) = bus("fr");
     let sub = bus.subscriber::<RgbdFrameV1>(services::CAMERA_RGBD).unwrap();
     let mut publ = bus.publisher::<RgbdFrameV1>(services::CAMERA_RGBD).unwrap();
     publ.publish(|f| {
@@ -72,7 +74,8 @@ fn big_frame_round_trips_in_place() {
 
 #[test]
 fn wait_wakes_on_publish_from_another_thread() {
-    let (bus, cfg) = bus("wk");
+    let (domain, bus) = bus("wk");
+    let cfg = domain.cfg.clone();
     let sub = bus.subscriber::<HeartbeatV1>(services::HEARTBEAT).unwrap();
     let t = std::thread::spawn(move || {
         let bus2 = Bus::open(&cfg, "test-pub", ProcessId::Tool).unwrap();
@@ -115,7 +118,7 @@ unsafe impl Message for RgbdFrameV2 {
 
 #[test]
 fn opening_a_topic_with_another_version_names_both() {
-    let (bus, _) = bus("vm");
+    let (_domain, bus) = bus("vm");
     let _v2 = bus.publisher::<RgbdFrameV2>(services::CAMERA_RGBD).unwrap();
     let err = bus.subscriber::<RgbdFrameV1>(services::CAMERA_RGBD).unwrap_err();
     let msg = err.to_string();
@@ -126,8 +129,8 @@ fn opening_a_topic_with_another_version_names_both() {
 
 #[test]
 fn isolated_configs_do_not_see_each_other() {
-    let (a, _) = bus("ia");
-    let (b, _) = bus("ib");
+    let (_domain, a) = bus("ia");
+    let (_domain_b, b) = bus("ib");
     let sub_b = b.subscriber::<HeartbeatV1>(services::HEARTBEAT).unwrap();
     let mut pub_a = a.publisher::<HeartbeatV1>(services::HEARTBEAT).unwrap();
     pub_a.publish(|m| m.pid = 1).unwrap();
@@ -140,7 +143,26 @@ fn bad_settings_are_clear_errors() {
     cfg.prefix = "a/b".into();
     let e = Bus::open(&cfg, "x", ProcessId::Tool).unwrap_err().to_string();
     assert!(e.contains("bus.prefix"), "{e}");
-    let (bus, _) = bus("bn");
+    let (_domain, bus) = bus("bn");
     let e = bus.subscriber::<HeartbeatV1>("").unwrap_err().to_string();
     assert!(e.contains("invalid topic name"), "{e}");
+}
+
+#[test]
+fn a_finished_domain_leaves_no_files() {
+    let domain = testing::TestDomain::new("dm");
+    let cfg = domain.cfg.clone();
+    {
+        let bus = Bus::open(&cfg, "domain-node", ProcessId::Tool).unwrap();
+        let _sub = bus.subscriber::<HeartbeatV1>(services::HEARTBEAT).unwrap();
+        let mut p = bus.publisher::<HeartbeatV1>(services::HEARTBEAT).unwrap();
+        p.publish(|m| m.pid = 1).unwrap();
+        assert_eq!(domain_nodes(&cfg).unwrap(), (1, 0));
+        assert!(!domain_files(&cfg).is_empty());
+        // Refused while a node is alive.
+        assert!(!remove_idle_domain(&cfg).unwrap());
+    }
+    assert_eq!(domain_nodes(&cfg).unwrap(), (0, 0));
+    assert!(remove_idle_domain(&cfg).unwrap());
+    assert_eq!(domain_files(&cfg), Vec::<String>::new());
 }

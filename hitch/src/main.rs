@@ -1,1 +1,141 @@
-fn main(){}
+use anyhow::Context as _;
+use clap::{Parser, Subcommand};
+use rt_config::Config;
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::Duration;
+
+/// robohitch: a UR arm that ties a hitch knot, driven by a learned pick–rotate–place policy.
+#[derive(Debug, Parser)]
+#[command(version, about)]
+struct Cli {
+    #[command(subcommand)]
+    command: Cmd,
+}
+
+#[derive(Debug, Subcommand)]
+enum Cmd {
+    /// Start the process set (capture, perception, inference, servo) and supervise it.
+    Up {
+        #[arg(long, default_value = "configs/sim.toml")]
+        config: PathBuf,
+        /// Validate the config and exit (non-zero, naming the key, when it is bad).
+        #[arg(long)]
+        check_config: bool,
+        /// Stop by itself after this many seconds.
+        #[arg(long)]
+        duration_s: Option<f64>,
+        /// Run directory (default: <run.dir>/<stamp>).
+        #[arg(long)]
+        run_dir: Option<PathBuf>,
+        /// No status lines and no latency summary.
+        #[arg(long)]
+        quiet: bool,
+    },
+    /// Health of a running process set (from its heartbeats).
+    Status {
+        #[arg(long, default_value = "configs/sim.toml")]
+        config: PathBuf,
+    },
+    /// Write an RGB-D recording: from the camera topic, or a synthetic one.
+    Record {
+        /// Output directory.
+        #[arg(long)]
+        out: PathBuf,
+        /// Number of frames.
+        #[arg(long, default_value_t = 30)]
+        frames: usize,
+        /// Generate a synthetic rope-on-table sequence instead of recording the bus.
+        #[arg(long)]
+        synthetic: bool,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Frame rate of a synthetic sequence.
+        #[arg(long, default_value_t = 15.0)]
+        rate_hz: f64,
+        #[arg(long, default_value = "configs/sim.toml")]
+        config: PathBuf,
+        /// Give up recording the bus after this many seconds.
+        #[arg(long, default_value_t = 30.0)]
+        timeout_s: f64,
+    },
+    /// Merge the latency histograms of a run directory and print p50/p90/p99/p99.9/max.
+    Latency { dir: PathBuf },
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    match run(cli) {
+        Ok(code) => code,
+        Err(e) => {
+            eprintln!("hitch: {e:#}");
+            ExitCode::from(1)
+        }
+    }
+}
+
+fn run(cli: Cli) -> anyhow::Result<ExitCode> {
+    match cli.command {
+        Cmd::Up { config, check_config, duration_s, run_dir, quiet } => {
+            if check_config {
+                return Ok(match Config::load(&config) {
+                    Ok(_) => {
+                        println!("{}: config ok", config.display());
+                        ExitCode::SUCCESS
+                    }
+                    Err(e) => {
+                        eprintln!("hitch: {e}");
+                        ExitCode::from(2)
+                    }
+                });
+            }
+            let bin_dir = std::env::current_exe()?
+                .parent()
+                .context("locating the hitch binary's directory")?
+                .to_path_buf();
+            let opts = hitch::launcher::UpOptions {
+                config_path: config,
+                run_dir,
+                duration: duration_s.map(Duration::from_secs_f64),
+                verbose: !quiet,
+                bin_dir,
+            };
+            let outcome = hitch::launcher::up(&opts)?;
+            if !quiet {
+                println!("\nlatency summary ({}):", outcome.run_dir.display());
+                match hitch::latency_report(&outcome.run_dir) {
+                    Ok(r) => print!("{r}"),
+                    Err(e) => println!("  {e:#}"),
+                }
+            }
+            Ok(if outcome.clean { ExitCode::SUCCESS } else { ExitCode::from(1) })
+        }
+        Cmd::Status { config } => {
+            let cfg = Config::load(&config)?;
+            let (text, any) = hitch::status(&cfg)?;
+            print!("{text}");
+            Ok(if any { ExitCode::SUCCESS } else { ExitCode::from(1) })
+        }
+        Cmd::Record { out, frames, synthetic, seed, rate_hz, config, timeout_s } => {
+            if frames == 0 {
+                anyhow::bail!("--frames must be at least 1");
+            }
+            if synthetic {
+                if !(rate_hz.is_finite() && rate_hz > 0.0) {
+                    anyhow::bail!("--rate-hz must be a positive number");
+                }
+                let m = hitch_capture::synthetic::write_recording(&out, frames, seed, rate_hz)?;
+                println!("wrote {} synthetic frames to {}", m.frame_count, out.display());
+            } else {
+                let cfg = Config::load(&config)?;
+                let n = hitch::record_from_bus(&cfg, &out, frames, Duration::from_secs_f64(timeout_s))?;
+                println!("recorded {n} frames to {}", out.display());
+            }
+            Ok(ExitCode::SUCCESS)
+        }
+        Cmd::Latency { dir } => {
+            print!("{}", hitch::latency_report(&dir)?);
+            Ok(ExitCode::SUCCESS)
+        }
+    }
+}

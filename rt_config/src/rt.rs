@@ -20,6 +20,11 @@ pub struct RtReport {
 pub fn apply(cfg: &RtConfig) -> RtReport {
     let mut report = RtReport::default();
 
+    // Periodic loops want their absolute deadlines, not the default 50 µs timer slack that
+    // SCHED_OTHER threads get (SCHED_FIFO threads have none anyway).
+    // SAFETY: plain prctl on the calling thread.
+    unsafe { libc::prctl(libc::PR_SET_TIMERSLACK, 1 as libc::c_ulong) };
+
     if cfg.priority > 0 {
         let param = libc::sched_param { sched_priority: cfg.priority };
         // SAFETY: pid 0 = calling thread, valid sched_param pointer.

@@ -1,0 +1,112 @@
+//! Helpers for the end-to-end tests: locating the built binaries and writing isolated configs.
+//!
+//! The binaries must be built first (`cargo build --workspace --bins`; `make test` does it): an
+//! integration test of this package cannot make cargo build another package's binaries.
+
+use rt_config::BusConfig;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+/// `target/<profile>/` of the running test binary.
+pub fn bin_dir() -> PathBuf {
+    let exe = std::env::current_exe().expect("test executable path");
+    let deps = exe.parent().expect("deps dir");
+    deps.parent().expect("profile dir").to_path_buf()
+}
+
+/// Path of a workspace binary, with a clear failure when it was not built.
+pub fn bin(name: &str) -> PathBuf {
+    let p = bin_dir().join(name);
+    assert!(
+        p.is_file(),
+        "{} is missing: build the binaries first (cargo build --workspace --bins, or make test)",
+        p.display()
+    );
+    p
+}
+
+/// A process-set config on an isolated bus, replaying `recording` at `rate_hz`.
+pub fn write_config(dir: &Path, bus: &BusConfig, recording: &Path, rate_hz: f64, extra: &str) -> PathBuf {
+    let text = format!(
+        r#"
+[bus]
+prefix = "{prefix}"
+root_path = "{root}"
+
+[run]
+dir = "{runs}"
+histogram_flush_ms = 200
+heartbeat_period_ms = 50
+
+[launcher]
+grace_period_ms = 1500
+health_timeout_ms = 500
+status_period_ms = 200
+restart = {{ policy = "on-failure", max_restarts = 3, backoff_ms = 100, backoff_max_ms = 1000 }}
+
+[capture]
+source = "replay"
+replay = {{ path = "{rec}", rate_hz = {rate_hz}, loop_playback = true }}
+
+[inference]
+model_path = "{dir}/no-model-here.onnx"
+
+[servo]
+rate_hz = 500
+robot_host = "none"
+{extra}
+"#,
+        prefix = bus.prefix,
+        root = bus.root_path.display(),
+        runs = dir.join("runs").display(),
+        rec = recording.display(),
+        dir = dir.display(),
+    );
+    let path = dir.join("set.toml");
+    std::fs::write(&path, text).expect("write config");
+    path
+}
+
+/// `hitch up` on `config` with run directory `run_dir`, output to `run_dir/../up.log`.
+pub fn launch(config: &Path, run_dir: &Path) -> Child {
+    let log = std::fs::File::create(run_dir.with_extension("log")).expect("log file");
+    Command::new(bin("hitch"))
+        .args(["up", "--quiet", "--config"])
+        .arg(config)
+        .arg("--run-dir")
+        .arg(run_dir)
+        .stdin(Stdio::null())
+        .stdout(log.try_clone().expect("log"))
+        .stderr(log)
+        .spawn()
+        .expect("spawn hitch up")
+}
+
+/// Sends SIGTERM and waits; returns how long the exit took and the status.
+pub fn terminate(child: &mut Child, limit: Duration) -> (Duration, Option<std::process::ExitStatus>) {
+    let t0 = Instant::now();
+    // SAFETY: plain kill on our own child.
+    unsafe { libc::kill(child.id() as libc::pid_t, libc::SIGTERM) };
+    while t0.elapsed() < limit {
+        if let Ok(Some(st)) = child.try_wait() {
+            return (t0.elapsed(), Some(st));
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    let _ = child.kill();
+    let _ = child.wait();
+    (t0.elapsed(), None)
+}
+
+/// Text of the launcher's log next to `run_dir`, and of every process log inside it.
+pub fn logs(run_dir: &Path) -> String {
+    let mut out = std::fs::read_to_string(run_dir.with_extension("log")).unwrap_or_default();
+    if let Ok(entries) = std::fs::read_dir(run_dir.join("logs")) {
+        for e in entries.flatten() {
+            out.push_str(&format!("\n--- {} ---\n", e.path().display()));
+            out.push_str(&std::fs::read_to_string(e.path()).unwrap_or_default());
+        }
+    }
+    out
+}

@@ -91,7 +91,7 @@ pub fn run(ctx: &mut Context) -> anyhow::Result<()> {
     if has_robot {
         anyhow::bail!("robot_host = {:?}: the RTDE client is not implemented yet; use \"none\"", cfg.robot_host);
     }
-    heartbeat.set(HealthState::NoRobot, "no robot: robot_host = none");
+    heartbeat.set(HealthState::NoRobot, "robot_host = none");
     let max_age_ns = cfg.max_observation_age_ms * 1_000_000;
     let mut timer = PeriodicTimer::new(1_000_000_000 / cfg.rate_hz as u64)?;
     let mut last = LastAction {

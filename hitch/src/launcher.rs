@@ -1,0 +1,407 @@
+//! `hitch up`: starts the process set as child processes and supervises it.
+//!
+//! Semantics (the systemd units will have the same): each enabled process is started in the
+//! order of `PROCESS_NAMES`; when one exits, its restart policy (`[launcher.restart]` or its own
+//! `[<name>.restart]`) decides: `on-failure` restarts after a non-zero exit or a signal, `always`
+//! after any exit, up to `max_restarts`, after an exponential back-off. SIGTERM/SIGINT to the
+//! launcher (or `--duration-s` running out) sends SIGTERM to every child (servo first: it is the
+//! one that must bring the arm to rest), SIGKILL after `grace_period_ms`, then removes what dead
+//! nodes left in shared memory. Health comes from the children's heartbeats.
+
+use anyhow::{bail, Context as _};
+use hitch_bus::{request_shutdown, shutdown_requested, Bus};
+use rt_config::{Config, RestartPolicy, PROCESS_NAMES};
+use serde::Serialize;
+use shared_types::{services, HealthState, HeartbeatV1, ProcessId};
+use std::collections::BTreeMap;
+use std::fs::OpenOptions;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+#[derive(Debug, Clone)]
+pub struct UpOptions {
+    pub config_path: PathBuf,
+    /// Use this run directory instead of `<run.dir>/<stamp>`.
+    pub run_dir: Option<PathBuf>,
+    /// Stop by itself after this long.
+    pub duration: Option<Duration>,
+    /// Print status lines and the latency summary.
+    pub verbose: bool,
+    /// Where the `hitch-<process>` binaries are (default: next to `hitch`).
+    pub bin_dir: PathBuf,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ChildState {
+    Running,
+    WaitingToRestart,
+    Exited,
+    GaveUp,
+}
+
+struct Supervised {
+    name: &'static str,
+    id: ProcessId,
+    policy: RestartPolicy,
+    child: Option<Child>,
+    pid: u32,
+    restarts: u32,
+    state: ChildState,
+    restart_at: Option<Instant>,
+    last_exit: Option<String>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct ProcessStatus {
+    pub name: String,
+    pub pid: u32,
+    pub state: ChildState,
+    pub restarts: u32,
+    pub last_exit: Option<String>,
+    pub health: String,
+    pub detail: String,
+    pub heartbeat_age_ms: Option<u64>,
+    pub healthy: bool,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct SetStatus {
+    pub run_dir: String,
+    pub launcher_pid: u32,
+    pub uptime_s: f64,
+    pub processes: Vec<ProcessStatus>,
+}
+
+#[derive(Debug, Clone)]
+struct Health {
+    state: HealthState,
+    detail: String,
+    pid: u32,
+    seen: Instant,
+}
+
+/// Result of a supervised run.
+#[derive(Debug)]
+pub struct UpOutcome {
+    pub run_dir: PathBuf,
+    /// True when every child stopped cleanly at shutdown and none gave up.
+    pub clean: bool,
+    pub shutdown_took: Duration,
+}
+
+fn process_id(name: &str) -> ProcessId {
+    match name {
+        "capture" => ProcessId::Capture,
+        "perception" => ProcessId::Perception,
+        "inference" => ProcessId::Inference,
+        _ => ProcessId::Servo,
+    }
+}
+
+/// `<run.dir>/<YYYYmmdd-HHMMSS>-<pid>` plus a `latest` link next to it.
+fn new_run_dir(base: &Path) -> anyhow::Result<PathBuf> {
+    let secs = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH)?.as_secs() as libc::time_t;
+    // SAFETY: gmtime_r writes into the provided tm.
+    let mut tm: libc::tm = unsafe { core::mem::zeroed() };
+    unsafe { libc::gmtime_r(&secs, &mut tm) };
+    let name = format!(
+        "{:04}{:02}{:02}-{:02}{:02}{:02}-{}",
+        tm.tm_year + 1900,
+        tm.tm_mon + 1,
+        tm.tm_mday,
+        tm.tm_hour,
+        tm.tm_min,
+        tm.tm_sec,
+        std::process::id()
+    );
+    let dir = base.join(&name);
+    std::fs::create_dir_all(&dir).with_context(|| format!("creating run directory {}", dir.display()))?;
+    let latest = base.join("latest");
+    let _ = std::fs::remove_file(&latest);
+    let _ = std::os::unix::fs::symlink(&name, &latest);
+    Ok(dir)
+}
+
+fn spawn(
+    s: &mut Supervised,
+    opts: &UpOptions,
+    config_abs: &Path,
+    run_dir: &Path,
+) -> anyhow::Result<()> {
+    let bin = opts.bin_dir.join(format!("hitch-{}", s.name));
+    if !bin.is_file() {
+        bail!("{} not found (build the workspace binaries: cargo build --workspace --bins)", bin.display());
+    }
+    let log_path = run_dir.join("logs").join(format!("{}.log", s.name));
+    let log = OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&log_path)
+        .with_context(|| format!("opening {}", log_path.display()))?;
+    let child = Command::new(&bin)
+        .arg("--config")
+        .arg(config_abs)
+        .arg("--run-dir")
+        .arg(run_dir)
+        .stdin(Stdio::null())
+        .stdout(log.try_clone()?)
+        .stderr(log)
+        .spawn()
+        .with_context(|| format!("starting {}", bin.display()))?;
+    s.pid = child.id();
+    s.child = Some(child);
+    s.state = ChildState::Running;
+    s.restart_at = None;
+    Ok(())
+}
+
+fn describe_exit(status: std::process::ExitStatus) -> String {
+    use std::os::unix::process::ExitStatusExt;
+    match (status.code(), status.signal()) {
+        (Some(c), _) => format!("exit {c}"),
+        (None, Some(sig)) => format!("signal {sig}"),
+        _ => "unknown".into(),
+    }
+}
+
+fn status_of(set: &[Supervised], health: &BTreeMap<ProcessId, Health>, timeout: Duration, run_dir: &Path, start: Instant) -> SetStatus {
+    let now = Instant::now();
+    let processes = set
+        .iter()
+        .map(|s| {
+            let h = health.get(&s.id).filter(|h| h.pid == s.pid);
+            let age = h.map(|h| now.duration_since(h.seen));
+            ProcessStatus {
+                name: s.name.to_string(),
+                pid: s.pid,
+                state: s.state,
+                restarts: s.restarts,
+                last_exit: s.last_exit.clone(),
+                health: h.map(|h| h.state.name().to_string()).unwrap_or_else(|| "no heartbeat".into()),
+                detail: h.map(|h| h.detail.clone()).unwrap_or_default(),
+                heartbeat_age_ms: age.map(|a| a.as_millis() as u64),
+                healthy: s.state == ChildState::Running && age.is_some_and(|a| a <= timeout),
+            }
+        })
+        .collect();
+    SetStatus {
+        run_dir: run_dir.display().to_string(),
+        launcher_pid: std::process::id(),
+        uptime_s: now.duration_since(start).as_secs_f64(),
+        processes,
+    }
+}
+
+pub fn format_status(st: &SetStatus) -> String {
+    st.processes
+        .iter()
+        .map(|p| {
+            let age = p.heartbeat_age_ms.map(|a| format!("{a} ms")).unwrap_or_else(|| "-".into());
+            format!(
+                "  {:<11} pid {:<7} {:<18} restarts {:<2} heartbeat {:>7}  {}{}",
+                p.name,
+                p.pid,
+                format!("{:?}", p.state).to_lowercase(),
+                p.restarts,
+                age,
+                p.health,
+                if p.detail.is_empty() { String::new() } else { format!(": {}", p.detail) }
+            )
+        })
+        .collect::<Vec<_>>()
+        .join("\n")
+}
+
+fn write_status(run_dir: &Path, st: &SetStatus) {
+    let tmp = run_dir.join(".status.json.tmp");
+    if let Ok(text) = serde_json::to_string_pretty(st) {
+        if std::fs::write(&tmp, text).is_ok() {
+            let _ = std::fs::rename(&tmp, run_dir.join("status.json"));
+        }
+    }
+}
+
+fn send_signal(pid: u32, sig: libc::c_int) {
+    if pid > 0 {
+        // SAFETY: plain syscall on a child pid we own.
+        unsafe { libc::kill(pid as libc::pid_t, sig) };
+    }
+}
+
+/// Runs the process set until SIGTERM/SIGINT or `opts.duration`.
+pub fn up(opts: &UpOptions) -> anyhow::Result<UpOutcome> {
+    let config = Config::load(&opts.config_path)?;
+    let config_abs = std::fs::canonicalize(&opts.config_path)?;
+    let run_dir = match &opts.run_dir {
+        Some(d) => {
+            std::fs::create_dir_all(d)?;
+            d.clone()
+        }
+        None => new_run_dir(&config.run.dir)?,
+    };
+    std::fs::create_dir_all(run_dir.join("logs"))?;
+    let bus = Bus::open(&config.bus, &format!("hitch-launcher-{}", std::process::id()), ProcessId::Launcher)?;
+    let heartbeats = bus.subscriber::<HeartbeatV1>(services::HEARTBEAT)?;
+    let mut own_heartbeat = hitch_runtime::Heartbeat::new(&bus, config.run.heartbeat_period_ms * 1_000_000)?;
+    own_heartbeat.set(HealthState::Ok, "supervising");
+
+    let mut set: Vec<Supervised> = PROCESS_NAMES
+        .iter()
+        .filter(|n| config.enabled(n))
+        .map(|&name| Supervised {
+            name,
+            id: process_id(name),
+            policy: config.restart_policy(name),
+            child: None,
+            pid: 0,
+            restarts: 0,
+            state: ChildState::Exited,
+            restart_at: None,
+            last_exit: None,
+        })
+        .collect();
+    if opts.verbose {
+        println!("hitch up: run directory {}", run_dir.display());
+    }
+    for s in set.iter_mut() {
+        spawn(s, opts, &config_abs, &run_dir)?;
+    }
+
+    let start = Instant::now();
+    let health_timeout = Duration::from_millis(config.launcher.health_timeout_ms);
+    let mut health: BTreeMap<ProcessId, Health> = BTreeMap::new();
+    let mut status_every = hitch_runtime::Every::new(config.launcher.status_period_ms * 1_000_000);
+    let mut cleanup_every = hitch_runtime::Every::new(1_000_000_000);
+
+    loop {
+        if shutdown_requested() {
+            break;
+        }
+        if opts.duration.is_some_and(|d| start.elapsed() >= d) {
+            request_shutdown();
+            break;
+        }
+        heartbeats.wait(Duration::from_millis(20))?;
+        while let Some(hb) = heartbeats.receive()? {
+            health.insert(
+                hb.header.source_id(),
+                Health {
+                    state: HealthState::from_u32(hb.state),
+                    detail: hb.detail.as_str().to_string(),
+                    pid: hb.pid,
+                    seen: Instant::now(),
+                },
+            );
+        }
+        let now = Instant::now();
+        for s in set.iter_mut() {
+            if let Some(child) = s.child.as_mut() {
+                if let Some(exit) = child.try_wait()? {
+                    let how = describe_exit(exit);
+                    s.child = None;
+                    s.last_exit = Some(how.clone());
+                    if s.policy.should_restart(exit.success(), s.restarts) {
+                        let delay = Duration::from_millis(s.policy.backoff_for(s.restarts + 1));
+                        s.state = ChildState::WaitingToRestart;
+                        s.restart_at = Some(now + delay);
+                        eprintln!("hitch up: {} (pid {}) ended with {how}; restart in {delay:?}", s.name, s.pid);
+                    } else {
+                        s.state = if exit.success() { ChildState::Exited } else { ChildState::GaveUp };
+                        eprintln!(
+                            "hitch up: {} (pid {}) ended with {how}; not restarted ({} restarts so far, policy {:?})",
+                            s.name, s.pid, s.restarts, s.policy.policy
+                        );
+                    }
+                }
+            }
+            if s.state == ChildState::WaitingToRestart && s.restart_at.is_some_and(|t| t <= now) {
+                // Resources the dead child left behind go first, so the new one starts clean.
+                bus.cleanup_dead_nodes();
+                s.restarts += 1;
+                spawn(s, opts, &config_abs, &run_dir)?;
+                eprintln!("hitch up: restarted {} (restart {}), pid {}", s.name, s.restarts, s.pid);
+            }
+        }
+        let mono = rt_config::clock::monotonic_ns();
+        if cleanup_every.due(mono) {
+            bus.cleanup_dead_nodes();
+        }
+        let running = set.iter().filter(|s| s.state == ChildState::Running).count();
+        own_heartbeat.detail.set(&format!("{running}/{} running", set.len()));
+        let _ = own_heartbeat.tick(mono);
+        if status_every.due(mono) {
+            let st = status_of(&set, &health, health_timeout, &run_dir, start);
+            write_status(&run_dir, &st);
+            if opts.verbose {
+                println!("hitch up: t = {:.1} s\n{}", st.uptime_s, format_status(&st));
+            }
+        }
+    }
+
+    // Shutdown: servo first (reverse start order), then wait for all, SIGKILL after the grace.
+    let t_stop = Instant::now();
+    own_heartbeat.set(HealthState::Stopping, "stopping the process set");
+    let _ = own_heartbeat.send_now();
+    for s in set.iter().rev() {
+        if s.child.is_some() {
+            send_signal(s.pid, libc::SIGTERM);
+        }
+    }
+    let grace = Duration::from_millis(config.launcher.grace_period_ms);
+    let mut clean = set.iter().all(|s| s.state != ChildState::GaveUp);
+    loop {
+        let mut alive = 0;
+        for s in set.iter_mut() {
+            if let Some(child) = s.child.as_mut() {
+                match child.try_wait()? {
+                    Some(exit) => {
+                        if !exit.success() {
+                            clean = false;
+                        }
+                        s.last_exit = Some(describe_exit(exit));
+                        s.state = ChildState::Exited;
+                        s.child = None;
+                    }
+                    None => alive += 1,
+                }
+            }
+        }
+        if alive == 0 {
+            break;
+        }
+        if t_stop.elapsed() > grace {
+            for s in set.iter_mut() {
+                if let Some(mut child) = s.child.take() {
+                    eprintln!("hitch up: {} (pid {}) ignored SIGTERM for {grace:?}; SIGKILL", s.name, s.pid);
+                    let _ = child.kill();
+                    let _ = child.wait();
+                    s.state = ChildState::Exited;
+                    s.last_exit = Some("killed".into());
+                    clean = false;
+                }
+            }
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    bus.cleanup_dead_nodes();
+    let shutdown_took = t_stop.elapsed();
+    let st = status_of(&set, &health, health_timeout, &run_dir, start);
+    write_status(&run_dir, &st);
+    if opts.verbose {
+        println!("hitch up: stopped in {shutdown_took:?}\n{}", format_status(&st));
+    }
+    drop(heartbeats);
+    drop(own_heartbeat);
+    drop(bus);
+    // The set is down: remove the domain's persistent segment too, unless another tool (say a
+    // `hitch status`) still has a node in it.
+    let _ = hitch_bus::remove_idle_domain(&config.bus);
+    let leftover = hitch_bus::domain_files(&config.bus);
+    if !leftover.is_empty() {
+        eprintln!("hitch up: warning: bus resources left after shutdown: {leftover:?}");
+    }
+    Ok(UpOutcome { run_dir, clean, shutdown_took })
+}
