@@ -472,8 +472,10 @@ pub mod testing {
         let n = COUNTER.fetch_add(1, Ordering::Relaxed);
         let pid = std::process::id();
         let nanos = rt_config::clock::monotonic_ns() % 1_000_000;
-        let prefix: String = format!("rht{tag}{pid}x{n}x{nanos}_").chars().take(32).collect();
-        let root = std::env::temp_dir().join("robohitch-tests").join(&prefix).join("iox2");
+        let tag: String = tag.chars().take(4).collect();
+        // Short on purpose: iceoryx2 puts root path + prefix into Unix socket paths (≤ 108 bytes).
+        let prefix = format!("t{tag}{n}_{}_{}_", pid % 100_000, nanos % 1000);
+        let root = std::path::PathBuf::from("/tmp/rht").join(&prefix);
         BusConfig { prefix, root_path: root }
     }
 
@@ -493,9 +495,7 @@ pub mod testing {
     impl Drop for TestDomain {
         fn drop(&mut self) {
             let _ = crate::remove_idle_domain(&self.cfg);
-            if let Some(dir) = self.cfg.root_path.parent() {
-                let _ = std::fs::remove_dir_all(dir);
-            }
+            let _ = std::fs::remove_dir_all(&self.cfg.root_path);
         }
     }
 }

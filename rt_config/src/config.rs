@@ -362,8 +362,10 @@ impl Config {
         if !self.bus.root_path.is_absolute() {
             return err("bus.root_path", format!("{} must be an absolute path", self.bus.root_path.display()));
         }
-        if self.bus.root_path.as_os_str().len() > 200 {
-            return err("bus.root_path", "must be at most 200 bytes (socket paths are short)".into());
+        if self.bus.root_path.as_os_str().len() + p.len() > 64 {
+            // iceoryx2 builds event socket paths from root path + prefix + a 40-byte hash;
+            // Unix socket paths end at 108 bytes.
+            return err("bus.root_path", "root_path and prefix together must be at most 64 bytes".into());
         }
         if self.run.dir.as_os_str().is_empty() {
             return err("run.dir", "must not be empty".into());

@@ -43,7 +43,9 @@ pub fn apply(cfg: &RtConfig) -> RtReport {
     if !cfg.cpus.is_empty() {
         // SAFETY: cpu_set_t is plain data; CPU_* only touch the set.
         let mut set: libc::cpu_set_t = unsafe { core::mem::zeroed() };
-        let online = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+        // CPUs online in the system, not in this process's (possibly inherited) affinity mask.
+        // SAFETY: plain sysconf.
+        let online = unsafe { libc::sysconf(libc::_SC_NPROCESSORS_ONLN) }.max(1) as usize;
         let usable: Vec<usize> = cfg.cpus.iter().copied().filter(|&c| c < online).collect();
         for &c in &cfg.cpus {
             if c >= online {

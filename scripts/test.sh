@@ -1,0 +1,9 @@
+#!/usr/bin/env bash
+# The whole test suite, as CI runs it. The end-to-end tests start the real binaries, so those are
+# built first (an integration test cannot make cargo build another package's binaries).
+set -euo pipefail
+cd "$(dirname "${BASH_SOURCE[0]}")/.."
+./scripts/setup.sh
+export IOX2_LOG_LEVEL="${IOX2_LOG_LEVEL:-Error}"
+cargo build --locked --workspace --bins
+cargo test --locked --workspace
