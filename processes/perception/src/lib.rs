@@ -52,6 +52,10 @@ pub fn answer_frame(f: &RgbdFrameV1, out: &mut KeypointSetV1) {
     }
 }
 
+pub mod dbscan;
+pub mod keypoints;
+pub mod kmeans;
+
 pub fn run(ctx: &mut Context) -> anyhow::Result<()> {
     let frames = ctx.bus.subscriber::<RgbdFrameV1>(services::CAMERA_RGBD)?;
     let mut publisher = ctx.bus.publisher::<KeypointSetV1>(services::KEYPOINTS)?;

@@ -1,0 +1,561 @@
+//! Exact DBSCAN on a uniform grid (the Gunawan / Wang–Gu–Shun cell idea), one thread, no
+//! allocation after construction.
+//!
+//! Semantics are scikit-learn's: a point is *core* when at least `min_samples` points (itself
+//! included) lie within distance ≤ eps (computed in f64 from the f32 input, as scikit-learn's
+//! trees do); clusters are the connected components of core points under "within eps"; a
+//! non-core point within eps of a core point is a *border* point, every other point is noise.
+//! Border points join the cluster of their nearest core point (scikit-learn lets them join any
+//! adjacent cluster; nearest makes the result independent of input order).
+//!
+//! Grid: cells of side eps/√3, so any two points of one cell are within eps: a cell holding
+//! ≥ min_samples points makes all of them core without a distance test. Neighbour cells are those
+//! within two cells in x, y and z. Cells are found through a dense 2-D table of (x, y) columns
+//! over the cloud's bounding box, each column listing its cells sorted by z.
+
+use thiserror::Error;
+
+pub const NOISE: i32 = -1;
+
+#[derive(Debug, Error, PartialEq)]
+pub enum DbscanError {
+    #[error("eps must be a finite number > 0 (got {0})")]
+    BadEps(f64),
+    #[error("min_samples must be ≥ 1")]
+    BadMinSamples,
+    #[error("{n} points exceed the capacity of {capacity}")]
+    OverCapacity { n: usize, capacity: usize },
+    #[error("point {index} is not finite")]
+    NonFinite { index: usize },
+    #[error("the cloud spans {cells} grid columns, more than the {max} this instance holds (eps too small for the extent)")]
+    TooManyColumns { cells: usize, max: usize },
+}
+
+#[derive(Debug, Clone, Copy, Default)]
+struct Cell {
+    key_z: i32,
+    /// Range in `sorted` (points of this cell).
+    start: u32,
+    len: u32,
+    /// Column index (x, y) of this cell.
+    col: u32,
+    /// Number of core points in this cell.
+    core_count: u32,
+}
+
+/// Reusable DBSCAN state sized for `capacity` points.
+pub struct Dbscan {
+    capacity: usize,
+    max_columns: usize,
+    // Per point (input order).
+    cell_of: Vec<u32>,
+    cx: Vec<i32>,
+    cy: Vec<i32>,
+    cz: Vec<i32>,
+    // Per point (grouped by cell).
+    sorted: Vec<u32>,
+    sorted_xyz: Vec<[f64; 3]>,
+    sorted_core: Vec<bool>,
+    // Cells and columns.
+    cells: Vec<Cell>,
+    col_start: Vec<u32>,
+    col_len: Vec<u32>,
+    col_touched: Vec<u32>,
+    parent: Vec<u32>,
+    cell_label: Vec<i32>,
+    nx: usize,
+}
+
+/// Result of one run, in input order.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct DbscanSummary {
+    pub clusters: usize,
+    pub core: usize,
+    pub noise: usize,
+}
+
+impl Dbscan {
+    /// `capacity` points; up to `max_columns` grid columns (x·y cells of side eps/√3 over the
+    /// cloud's bounding box; 1<<22 columns = 16 MiB of tables).
+    pub fn new(capacity: usize, max_columns: usize) -> Dbscan {
+        Dbscan {
+            capacity,
+            max_columns,
+            cell_of: vec![0; capacity],
+            cx: vec![0; capacity],
+            cy: vec![0; capacity],
+            cz: vec![0; capacity],
+            sorted: vec![0; capacity],
+            sorted_xyz: vec![[0.0; 3]; capacity],
+            sorted_core: vec![false; capacity],
+            cells: Vec::with_capacity(capacity),
+            col_start: vec![0; max_columns],
+            col_len: vec![0; max_columns],
+            col_touched: Vec::with_capacity(capacity),
+            parent: Vec::with_capacity(capacity),
+            cell_label: Vec::with_capacity(capacity),
+            nx: 0,
+        }
+    }
+
+    pub fn capacity(&self) -> usize {
+        self.capacity
+    }
+
+    /// Clusters `points`; writes a label per point (cluster 0.., or `NOISE`) and the core flag.
+    /// Cluster ids are numbered in order of each cluster's first core point in the grid order.
+    pub fn run(
+        &mut self,
+        points: &[[f32; 3]],
+        eps: f64,
+        min_samples: usize,
+        labels: &mut [i32],
+        core: &mut [bool],
+    ) -> Result<DbscanSummary, DbscanError> {
+        let n = points.len();
+        if !(eps.is_finite() && eps > 0.0) {
+            return Err(DbscanError::BadEps(eps));
+        }
+        if min_samples == 0 {
+            return Err(DbscanError::BadMinSamples);
+        }
+        if n > self.capacity {
+            return Err(DbscanError::OverCapacity { n, capacity: self.capacity });
+        }
+        assert!(labels.len() >= n && core.len() >= n, "output slices shorter than the cloud");
+        if n == 0 {
+            return Ok(DbscanSummary { clusters: 0, core: 0, noise: 0 });
+        }
+        let eps2 = eps * eps;
+        // Slightly under eps/√3 so rounding never makes a cell's diagonal exceed eps.
+        let side = eps / 3f64.sqrt() * (1.0 - 1e-9);
+        let inv = 1.0 / side;
+
+        // Bounding box and integer cell coordinates.
+        let mut lo = [f64::INFINITY; 3];
+        for (i, p) in points.iter().enumerate() {
+            for k in 0..3 {
+                let v = p[k] as f64;
+                if !v.is_finite() {
+                    return Err(DbscanError::NonFinite { index: i });
+                }
+                if v < lo[k] {
+                    lo[k] = v;
+                }
+            }
+        }
+        let (mut nx, mut ny) = (0i64, 0i64);
+        for (i, p) in points.iter().enumerate() {
+            let x = ((p[0] as f64 - lo[0]) * inv).floor() as i32;
+            let y = ((p[1] as f64 - lo[1]) * inv).floor() as i32;
+            let z = ((p[2] as f64 - lo[2]) * inv).floor() as i32;
+            self.cx[i] = x;
+            self.cy[i] = y;
+            self.cz[i] = z;
+            nx = nx.max(x as i64 + 1);
+            ny = ny.max(y as i64 + 1);
+        }
+        let columns = (nx * ny) as usize;
+        if columns > self.max_columns {
+            return Err(DbscanError::TooManyColumns { cells: columns, max: self.max_columns });
+        }
+        let ny_u = ny as usize;
+        self.nx = nx as usize;
+
+        // Group points by column (counting sort), then by z within each column.
+        self.col_touched.clear();
+        for i in 0..n {
+            let c = self.cx[i] as usize * ny_u + self.cy[i] as usize;
+            if self.col_len[c] == 0 {
+                self.col_touched.push(c as u32);
+            }
+            self.col_len[c] += 1;
+        }
+        // Columns in (x, y) order make the cell order canonical (independent of input order).
+        self.col_touched.sort_unstable();
+        let mut acc = 0u32;
+        for &c in &self.col_touched {
+            let c = c as usize;
+            self.col_start[c] = acc;
+            acc += self.col_len[c];
+            self.col_len[c] = 0; // reused as a fill cursor
+        }
+        for i in 0..n {
+            let c = self.cx[i] as usize * ny_u + self.cy[i] as usize;
+            let slot = self.col_start[c] + self.col_len[c];
+            self.sorted[slot as usize] = i as u32;
+            self.col_len[c] += 1;
+        }
+        // Within each column: sort by z (columns are short), then cut into cells.
+        self.cells.clear();
+        for ci in 0..self.col_touched.len() {
+            let c = self.col_touched[ci] as usize;
+            let (s, l) = (self.col_start[c] as usize, self.col_len[c] as usize);
+            let cz = &self.cz;
+            // Ties broken by coordinates, not input index: the grid order is canonical, so
+            // everything seeded from it (k-means++) is independent of the input order.
+            self.sorted[s..s + l].sort_unstable_by_key(|&i| {
+                let p = points[i as usize];
+                (cz[i as usize], p[0].to_bits(), p[1].to_bits(), p[2].to_bits())
+            });
+            let first_cell = self.cells.len() as u32;
+            let mut j = s;
+            while j < s + l {
+                let z = cz[self.sorted[j] as usize];
+                let mut e = j + 1;
+                while e < s + l && cz[self.sorted[e] as usize] == z {
+                    e += 1;
+                }
+                self.cells.push(Cell { key_z: z, start: j as u32, len: (e - j) as u32, col: c as u32, core_count: 0 });
+                j = e;
+            }
+            // From here on a column's start/len index cells, not points.
+            self.col_start[c] = first_cell;
+            self.col_len[c] = self.cells.len() as u32 - first_cell;
+        }
+        for (cell_idx, cell) in self.cells.iter().enumerate() {
+            for j in cell.start..cell.start + cell.len {
+                let i = self.sorted[j as usize] as usize;
+                self.cell_of[i] = cell_idx as u32;
+                let p = points[i];
+                self.sorted_xyz[j as usize] = [p[0] as f64, p[1] as f64, p[2] as f64];
+            }
+        }
+
+        // Core points.
+        let ncells = self.cells.len();
+        for ci in 0..ncells {
+            let cell = self.cells[ci];
+            let range = cell.start as usize..(cell.start + cell.len) as usize;
+            if cell.len as usize >= min_samples {
+                self.sorted_core[range].fill(true);
+                self.cells[ci].core_count = cell.len;
+                continue;
+            }
+            let mut core_count = 0;
+            for j in range {
+                let p = self.sorted_xyz[j];
+                let mut count = cell.len as usize; // own cell: all within eps
+                let done = self.for_each_neighbor_cell(ci, ny_u, |this, nc| {
+                    if nc == ci {
+                        return false;
+                    }
+                    let other = this.cells[nc];
+                    for k in other.start..other.start + other.len {
+                        if dist2(&p, &this.sorted_xyz[k as usize]) <= eps2 {
+                            count += 1;
+                            if count >= min_samples {
+                                return true;
+                            }
+                        }
+                    }
+                    false
+                });
+                let is_core = done || count >= min_samples;
+                self.sorted_core[j] = is_core;
+                core_count += is_core as u32;
+            }
+            self.cells[ci].core_count = core_count;
+        }
+
+        // Union cells that hold core points within eps of each other.
+        self.parent.clear();
+        self.parent.extend(0..ncells as u32);
+        for ci in 0..ncells {
+            if self.cells[ci].core_count == 0 {
+                continue;
+            }
+            self.for_each_neighbor_cell(ci, ny_u, |this, nc| {
+                if nc <= ci || this.cells[nc].core_count == 0 {
+                    return false;
+                }
+                let (ra, rb) = (find(&mut this.parent, ci as u32), find(&mut this.parent, nc as u32));
+                if ra == rb {
+                    return false;
+                }
+                if this.cells_touch(ci, nc, eps2) {
+                    let (lo_r, hi_r) = if ra < rb { (ra, rb) } else { (rb, ra) };
+                    this.parent[hi_r as usize] = lo_r;
+                }
+                false
+            });
+        }
+
+        // Cluster ids by first core cell in grid order.
+        self.cell_label.clear();
+        self.cell_label.resize(ncells, NOISE);
+        let mut clusters = 0i32;
+        for ci in 0..ncells {
+            if self.cells[ci].core_count == 0 {
+                continue;
+            }
+            let r = find(&mut self.parent, ci as u32) as usize;
+            if self.cell_label[r] == NOISE {
+                self.cell_label[r] = clusters;
+                clusters += 1;
+            }
+            self.cell_label[ci] = self.cell_label[r];
+        }
+
+        // Labels: core points take their cell's cluster; others the nearest core point's, if any
+        // lies within eps.
+        let (mut n_core, mut n_noise) = (0, 0);
+        for ci in 0..ncells {
+            let cell = self.cells[ci];
+            for j in cell.start as usize..(cell.start + cell.len) as usize {
+                let i = self.sorted[j] as usize;
+                if self.sorted_core[j] {
+                    labels[i] = self.cell_label[ci];
+                    core[i] = true;
+                    n_core += 1;
+                    continue;
+                }
+                core[i] = false;
+                let p = self.sorted_xyz[j];
+                let mut best = (f64::INFINITY, NOISE);
+                self.for_each_neighbor_cell(ci, ny_u, |this, nc| {
+                    if this.cells[nc].core_count == 0 {
+                        return false;
+                    }
+                    let other = this.cells[nc];
+                    for k in other.start..other.start + other.len {
+                        let k = k as usize;
+                        if !this.sorted_core[k] {
+                            continue;
+                        }
+                        let d = dist2(&p, &this.sorted_xyz[k]);
+                        if d <= eps2 && d < best.0 {
+                            best = (d, this.cell_label[nc]);
+                        }
+                    }
+                    false
+                });
+                labels[i] = best.1;
+                if best.1 == NOISE {
+                    n_noise += 1;
+                }
+            }
+        }
+
+        // Reset the column tables for the next run (only the touched entries).
+        for &c in &self.col_touched {
+            self.col_start[c as usize] = 0;
+            self.col_len[c as usize] = 0;
+        }
+        Ok(DbscanSummary { clusters: clusters as usize, core: n_core, noise: n_noise })
+    }
+
+    /// Input indices of the last run's points in grid order (canonical: the same for any
+    /// permutation of the input).
+    pub fn grid_order(&self, n: usize) -> &[u32] {
+        &self.sorted[..n]
+    }
+
+    /// Calls `f(self, neighbour_cell)` for every non-empty cell within ±2 in x, y, z of `ci`
+    /// (itself included) until `f` returns true; returns whether it did.
+    #[inline]
+    fn for_each_neighbor_cell(&mut self, ci: usize, ny: usize, mut f: impl FnMut(&mut Self, usize) -> bool) -> bool {
+        let cell = self.cells[ci];
+        let col = cell.col as usize;
+        let (x, y) = ((col / ny) as i64, (col % ny) as i64);
+        let nx_max = self.nx as i64;
+        for dx in -2..=2i64 {
+            let xx = x + dx;
+            if xx < 0 || xx >= nx_max {
+                continue;
+            }
+            for dy in -2..=2i64 {
+                let yy = y + dy;
+                if yy < 0 || yy >= ny as i64 {
+                    continue;
+                }
+                let c = xx as usize * ny + yy as usize;
+                let (s, l) = (self.col_start[c] as usize, self.col_len[c] as usize);
+                for nc in s..s + l {
+                    let dz = self.cells[nc].key_z as i64 - cell.key_z as i64;
+                    if dz < -2 {
+                        continue;
+                    }
+                    if dz > 2 {
+                        break;
+                    }
+                    if f(self, nc) {
+                        return true;
+                    }
+                }
+            }
+        }
+        false
+    }
+
+    /// Whether some core point of cell `a` is within eps of some core point of cell `b`.
+    fn cells_touch(&self, a: usize, b: usize, eps2: f64) -> bool {
+        let (ca, cb) = (self.cells[a], self.cells[b]);
+        for i in ca.start as usize..(ca.start + ca.len) as usize {
+            if !self.sorted_core[i] {
+                continue;
+            }
+            let p = &self.sorted_xyz[i];
+            for j in cb.start as usize..(cb.start + cb.len) as usize {
+                if self.sorted_core[j] && dist2(p, &self.sorted_xyz[j]) <= eps2 {
+                    return true;
+                }
+            }
+        }
+        false
+    }
+
+}
+
+#[inline(always)]
+fn dist2(a: &[f64; 3], b: &[f64; 3]) -> f64 {
+    let (dx, dy, dz) = (a[0] - b[0], a[1] - b[1], a[2] - b[2]);
+    dx * dx + dy * dy + dz * dz
+}
+
+fn find(parent: &mut [u32], mut i: u32) -> u32 {
+    while parent[i as usize] != i {
+        let g = parent[parent[i as usize] as usize];
+        parent[i as usize] = g;
+        i = g;
+    }
+    i
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Brute-force reference with scikit-learn's definitions.
+    pub(crate) fn reference(points: &[[f32; 3]], eps: f64, min_samples: usize) -> (Vec<bool>, Vec<i32>) {
+        let n = points.len();
+        let p: Vec<[f64; 3]> = points.iter().map(|p| [p[0] as f64, p[1] as f64, p[2] as f64]).collect();
+        let nb: Vec<Vec<usize>> =
+            (0..n).map(|i| (0..n).filter(|&j| dist2(&p[i], &p[j]) <= eps * eps).collect()).collect();
+        let core: Vec<bool> = nb.iter().map(|v| v.len() >= min_samples).collect();
+        let mut label = vec![NOISE; n];
+        let mut c = 0;
+        for i in 0..n {
+            if !core[i] || label[i] != NOISE {
+                continue;
+            }
+            let mut stack = vec![i];
+            label[i] = c;
+            while let Some(q) = stack.pop() {
+                for &r in &nb[q] {
+                    if core[r] && label[r] == NOISE {
+                        label[r] = c;
+                        stack.push(r);
+                    }
+                }
+            }
+            c += 1;
+        }
+        // Border: nearest core.
+        for i in 0..n {
+            if core[i] {
+                continue;
+            }
+            let best = nb[i]
+                .iter()
+                .filter(|&&j| core[j])
+                .min_by(|&&a, &&b| dist2(&p[i], &p[a]).partial_cmp(&dist2(&p[i], &p[b])).unwrap());
+            if let Some(&j) = best {
+                label[i] = label[j];
+            }
+        }
+        (core, label)
+    }
+
+    /// Same partition up to relabelling.
+    pub(crate) fn same_partition(a: &[i32], b: &[i32]) -> bool {
+        use std::collections::HashMap;
+        let mut ab = HashMap::new();
+        let mut ba = HashMap::new();
+        for (&x, &y) in a.iter().zip(b) {
+            if (x == NOISE) != (y == NOISE) {
+                return false;
+            }
+            if x == NOISE {
+                continue;
+            }
+            if *ab.entry(x).or_insert(y) != y || *ba.entry(y).or_insert(x) != x {
+                return false;
+            }
+        }
+        true
+    }
+
+    fn lcg_cloud(n: usize, seed: u64, spread: f32) -> Vec<[f32; 3]> {
+        let mut s = seed;
+        let mut r = || {
+            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            ((s >> 33) as f32) / (1u64 << 31) as f32
+        };
+        (0..n)
+            .map(|i| {
+                // A few dense blobs plus uniform noise.
+                if i % 5 == 0 {
+                    [r() * spread, r() * spread, r() * spread]
+                } else {
+                    let b = (i % 3) as f32 * 0.1;
+                    [b + r() * 0.03, b + r() * 0.03, r() * 0.03]
+                }
+            })
+            .collect()
+    }
+
+    #[test]
+    fn matches_brute_force_reference_on_random_clouds() {
+        let mut db = Dbscan::new(4000, 1 << 20);
+        for seed in 0..6 {
+            let pts = lcg_cloud(1500, seed, 0.4);
+            for (eps, ms) in [(0.01, 5), (0.015, 10), (0.03, 4), (0.005, 2)] {
+                let mut labels = vec![0; pts.len()];
+                let mut core = vec![false; pts.len()];
+                let s = db.run(&pts, eps, ms, &mut labels, &mut core).unwrap();
+                let (rc, rl) = reference(&pts, eps, ms);
+                assert_eq!(core, rc, "core mismatch seed {seed} eps {eps}");
+                assert!(same_partition(&labels, &rl), "partition mismatch seed {seed} eps {eps}");
+                assert_eq!(s.core, rc.iter().filter(|&&c| c).count());
+            }
+        }
+    }
+
+    #[test]
+    fn edge_cases() {
+        let mut db = Dbscan::new(100, 1 << 16);
+        let (mut l, mut c) = (vec![0; 100], vec![false; 100]);
+        assert_eq!(db.run(&[], 0.1, 3, &mut l, &mut c).unwrap().clusters, 0);
+        assert_eq!(db.run(&[[0.0; 3]], 0.0, 3, &mut l, &mut c), Err(DbscanError::BadEps(0.0)));
+        assert_eq!(db.run(&[[0.0; 3]], 0.1, 0, &mut l, &mut c), Err(DbscanError::BadMinSamples));
+        assert_eq!(
+            db.run(&[[0.0, f32::NAN, 0.0]], 0.1, 1, &mut l, &mut c),
+            Err(DbscanError::NonFinite { index: 0 })
+        );
+        let many = vec![[0.0f32; 3]; 101];
+        assert!(matches!(db.run(&many, 0.1, 1, &mut l, &mut c), Err(DbscanError::OverCapacity { .. })));
+        // Identical points: one cluster, all core.
+        let same = vec![[1.0f32, 2.0, 3.0]; 10];
+        let s = db.run(&same, 0.01, 10, &mut l, &mut c).unwrap();
+        assert_eq!((s.clusters, s.core, s.noise), (1, 10, 0));
+        // min_samples 1: every point is core.
+        let two = [[0.0f32; 3], [1.0, 0.0, 0.0]];
+        let s = db.run(&two, 0.5, 1, &mut l, &mut c).unwrap();
+        assert_eq!((s.clusters, s.core), (2, 2));
+        // Too fine a grid over too large an extent is refused, not allocated.
+        let far = [[0.0f32; 3], [1000.0, 1000.0, 0.0]];
+        assert!(matches!(db.run(&far, 0.01, 2, &mut l, &mut c), Err(DbscanError::TooManyColumns { .. })));
+    }
+
+    #[test]
+    fn exactly_eps_apart_is_a_neighbour() {
+        // 0.5 and 0.25 are exact in binary: the distance equals eps exactly.
+        let pts = [[0.0f32, 0.0, 0.0], [0.5, 0.0, 0.0], [0.25, 0.0, 0.0]];
+        let mut db = Dbscan::new(10, 1 << 10);
+        let (mut l, mut c) = (vec![0; 3], vec![false; 3]);
+        db.run(&pts, 0.25, 2, &mut l, &mut c).unwrap();
+        assert_eq!(c, vec![true, true, true]);
+        assert_eq!(l[0], l[1]);
+    }
+}

@@ -1,0 +1,466 @@
+//! Rope cloud → disordered keypoint set with grasp axes (paper section IV).
+//!
+//! DBSCAN splits the cloud into clusters; clusters smaller than `min_cluster_points` are dropped;
+//! the N_k keypoints are shared out over the kept clusters in proportion to their size (at least
+//! one each, largest remainder, never more than a cluster's points); K-means (k-means++, seeded)
+//! per cluster gives the centroids. The union is the keypoint set — no order along the rope is
+//! computed or implied. For every keypoint, the nearest cloud point p_c, its neighbourhood of
+//! radius r, and the SVD of the centred neighbourhood give the grasp axis v1 (principal
+//! direction) and σ2/σ1 as confidence; gripper yaw puts the jaws across the rope.
+
+use crate::dbscan::{Dbscan, DbscanError, DbscanSummary, NOISE};
+use crate::kmeans::KMeans;
+use nalgebra::{Matrix3, SymmetricEigen};
+use shared_types::KEYPOINT_CAPACITY;
+use thiserror::Error;
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ClusterParams {
+    pub eps_m: f64,
+    pub min_samples: usize,
+    pub min_cluster_points: usize,
+    pub n_keypoints: usize,
+    pub kmeans_seed: u64,
+    pub kmeans_max_iter: usize,
+    pub svd_radius_m: f64,
+}
+
+impl Default for ClusterParams {
+    fn default() -> Self {
+        ClusterParams {
+            eps_m: 0.015,
+            min_samples: 10,
+            min_cluster_points: 30,
+            n_keypoints: shared_types::N_KEYPOINTS,
+            kmeans_seed: 0,
+            kmeans_max_iter: 300,
+            svd_radius_m: 0.01,
+        }
+    }
+}
+
+#[derive(Debug, Error, PartialEq)]
+pub enum KeypointError {
+    #[error("empty cloud")]
+    Empty,
+    #[error("{0} points, fewer than the {1} keypoints asked for")]
+    TooFewPoints(usize, usize),
+    #[error("every point is noise or in a cluster below min_cluster_points")]
+    AllNoise,
+    #[error(transparent)]
+    Dbscan(#[from] DbscanError),
+    #[error("n_keypoints must be 1..={KEYPOINT_CAPACITY}")]
+    BadKeypointCount,
+}
+
+/// The keypoint set of one cloud (f64, same frame as the input cloud).
+#[derive(Debug, Clone)]
+pub struct Keypoints {
+    pub count: usize,
+    pub position: [[f64; 3]; KEYPOINT_CAPACITY],
+    /// DBSCAN cluster of each keypoint.
+    pub cluster: [i32; KEYPOINT_CAPACITY],
+    /// Unit principal axis of the local neighbourhood (sign: largest component positive).
+    pub axis: [[f64; 3]; KEYPOINT_CAPACITY],
+    /// Singular values σ1 ≥ σ2 ≥ σ3 of the centred neighbourhood.
+    pub singular: [[f64; 3]; KEYPOINT_CAPACITY],
+    /// Points in the SVD neighbourhood.
+    pub neighbourhood: [u32; KEYPOINT_CAPACITY],
+}
+
+impl Default for Keypoints {
+    fn default() -> Self {
+        Keypoints {
+            count: 0,
+            position: [[0.0; 3]; KEYPOINT_CAPACITY],
+            cluster: [NOISE; KEYPOINT_CAPACITY],
+            axis: [[0.0; 3]; KEYPOINT_CAPACITY],
+            singular: [[0.0; 3]; KEYPOINT_CAPACITY],
+            neighbourhood: [0; KEYPOINT_CAPACITY],
+        }
+    }
+}
+
+impl Keypoints {
+    /// σ2/σ1 (0 = a clean line, 1 = no preferred direction).
+    pub fn singular_ratio(&self, i: usize) -> f64 {
+        let s = self.singular[i];
+        if s[0] > 0.0 {
+            s[1] / s[0]
+        } else {
+            1.0
+        }
+    }
+}
+
+/// Gripper yaw about +z that closes the jaws across a rope running along `axis` (x-y plane of
+/// the frame the axis is in), wrapped to [−π/2, π/2].
+pub fn grasp_yaw(axis: &[f64; 3]) -> f64 {
+    let along = axis[1].atan2(axis[0]);
+    wrap_half_pi(along + core::f64::consts::FRAC_PI_2)
+}
+
+pub fn wrap_half_pi(a: f64) -> f64 {
+    use core::f64::consts::PI;
+    let mut a = a % PI;
+    if a > PI / 2.0 {
+        a -= PI;
+    } else if a < -PI / 2.0 {
+        a += PI;
+    }
+    a
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ClusterSummary {
+    pub dbscan: DbscanSummary,
+    pub kept_clusters: usize,
+    pub kmeans_iterations: usize,
+}
+
+/// Per-stage timings of one run, ns.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct StageTimes {
+    pub dbscan_ns: u64,
+    pub kmeans_ns: u64,
+    pub svd_ns: u64,
+}
+
+/// Reusable clustering state for clouds of up to `capacity` points.
+pub struct RopeClusterer {
+    dbscan: Dbscan,
+    kmeans: KMeans,
+    labels: Vec<i32>,
+    core: Vec<bool>,
+    sizes: Vec<u32>,
+    order: Vec<(u32, i32)>,
+    cluster_pts: Vec<[f64; 3]>,
+    cluster_starts: Vec<(i32, u32, u32)>,
+    centers: [[f64; 3]; KEYPOINT_CAPACITY],
+    times: StageTimes,
+}
+
+impl RopeClusterer {
+    pub fn new(capacity: usize) -> RopeClusterer {
+        RopeClusterer {
+            dbscan: Dbscan::new(capacity, 1 << 22),
+            kmeans: KMeans::new(capacity, KEYPOINT_CAPACITY),
+            labels: vec![NOISE; capacity],
+            core: vec![false; capacity],
+            sizes: Vec::with_capacity(capacity),
+            order: Vec::with_capacity(capacity),
+            cluster_pts: Vec::with_capacity(capacity),
+            cluster_starts: Vec::with_capacity(capacity),
+            centers: [[0.0; 3]; KEYPOINT_CAPACITY],
+            times: StageTimes::default(),
+        }
+    }
+
+    pub fn capacity(&self) -> usize {
+        self.dbscan.capacity()
+    }
+
+    /// DBSCAN labels of the last run (input order).
+    pub fn labels(&self, n: usize) -> &[i32] {
+        &self.labels[..n]
+    }
+
+    pub fn core(&self, n: usize) -> &[bool] {
+        &self.core[..n]
+    }
+
+    pub fn times(&self) -> StageTimes {
+        self.times
+    }
+
+    /// K_m per kept cluster: ≥ 1 each, ≤ its size, Σ = n_k, each further keypoint going to the
+    /// cluster furthest below its exact proportional share n_k·size/total.
+    pub fn allocate(sizes: &[u32], n_k: usize, out: &mut [usize]) {
+        let m = sizes.len();
+        let total: u64 = sizes.iter().map(|&s| s as u64).sum();
+        let mut given = 0;
+        for j in 0..m {
+            out[j] = 1;
+            given += 1;
+        }
+        // Largest remainder on what is left, repeated while caps bite.
+        while given < n_k {
+            let rest = n_k - given;
+            let mut best = (f64::NEG_INFINITY, usize::MAX);
+            let mut any = false;
+            for j in 0..m {
+                if out[j] as u32 >= sizes[j] {
+                    continue;
+                }
+                any = true;
+                // Deficit of cluster j against its exact proportional share.
+                let share = n_k as f64 * sizes[j] as f64 / total as f64;
+                let deficit = share - out[j] as f64;
+                if deficit > best.0 {
+                    best = (deficit, j);
+                }
+            }
+            if !any || rest == 0 {
+                break;
+            }
+            out[best.1] += 1;
+            given += 1;
+        }
+    }
+
+    /// Clusters `cloud` and fills `out`. Errors say why there is no keypoint set.
+    pub fn run(&mut self, cloud: &[[f32; 3]], p: &ClusterParams, out: &mut Keypoints) -> Result<ClusterSummary, KeypointError> {
+        let n = cloud.len();
+        out.count = 0;
+        if p.n_keypoints == 0 || p.n_keypoints > KEYPOINT_CAPACITY {
+            return Err(KeypointError::BadKeypointCount);
+        }
+        if n == 0 {
+            return Err(KeypointError::Empty);
+        }
+        if n < p.n_keypoints {
+            return Err(KeypointError::TooFewPoints(n, p.n_keypoints));
+        }
+        if n > self.capacity() {
+            return Err(DbscanError::OverCapacity { n, capacity: self.capacity() }.into());
+        }
+        let t0 = rt_config::clock::monotonic_ns();
+        let summary = self.dbscan.run(cloud, p.eps_m, p.min_samples, &mut self.labels[..n], &mut self.core[..n])?;
+        let t1 = rt_config::clock::monotonic_ns();
+
+        // Cluster sizes; keep the big ones, largest first (ties: lower id = earlier in grid order).
+        self.sizes.clear();
+        self.sizes.resize(summary.clusters, 0);
+        for &l in &self.labels[..n] {
+            if l != NOISE {
+                self.sizes[l as usize] += 1;
+            }
+        }
+        self.order.clear();
+        for (id, &s) in self.sizes.iter().enumerate() {
+            if s as usize >= p.min_cluster_points.max(1) {
+                self.order.push((s, id as i32));
+            }
+        }
+        self.order.sort_unstable_by(|a, b| b.0.cmp(&a.0).then(a.1.cmp(&b.1)));
+        self.order.truncate(p.n_keypoints);
+        if self.order.is_empty() {
+            return Err(KeypointError::AllNoise);
+        }
+        let kept = self.order.len();
+        let mut kept_sizes = [0u32; KEYPOINT_CAPACITY];
+        for (j, &(s, _)) in self.order.iter().enumerate() {
+            kept_sizes[j] = s;
+        }
+        let mut k_of = [0usize; KEYPOINT_CAPACITY];
+        Self::allocate(&kept_sizes[..kept], p.n_keypoints, &mut k_of);
+        let total_k: usize = k_of[..kept].iter().sum();
+        if total_k < p.n_keypoints {
+            return Err(KeypointError::TooFewPoints(kept_sizes[..kept].iter().sum::<u32>() as usize, p.n_keypoints));
+        }
+
+        // Gather each kept cluster's points in canonical grid order.
+        self.cluster_pts.clear();
+        self.cluster_starts.clear();
+        let order = self.dbscan.grid_order(n);
+        for &(_, id) in &self.order {
+            let start = self.cluster_pts.len() as u32;
+            for &i in order {
+                if self.labels[i as usize] == id {
+                    let q = cloud[i as usize];
+                    self.cluster_pts.push([q[0] as f64, q[1] as f64, q[2] as f64]);
+                }
+            }
+            self.cluster_starts.push((id, start, self.cluster_pts.len() as u32 - start));
+        }
+
+        let mut iterations = 0;
+        let mut kp = 0;
+        for (j, &(id, start, len)) in self.cluster_starts.iter().enumerate() {
+            let pts = &self.cluster_pts[start as usize..(start + len) as usize];
+            let k = k_of[j];
+            let seed = p.kmeans_seed ^ (j as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+            let r = self.kmeans.run(pts, k, seed, p.kmeans_max_iter, &mut self.centers[..k]);
+            iterations += r.iterations;
+            for c in 0..k {
+                out.position[kp] = self.centers[c];
+                out.cluster[kp] = id;
+                kp += 1;
+            }
+        }
+        out.count = kp;
+        let t2 = rt_config::clock::monotonic_ns();
+
+        // Grasp axes: nearest point of the keypoint's cluster, its r-neighbourhood, SVD.
+        let r2 = p.svd_radius_m * p.svd_radius_m;
+        for i in 0..out.count {
+            let (_, start, len) = self.cluster_starts.iter().copied().find(|c| c.0 == out.cluster[i]).unwrap_or((0, 0, 0));
+            let pts = &self.cluster_pts[start as usize..(start + len) as usize];
+            let (axis, sing, m) = local_axis(pts, &out.position[i], r2);
+            out.axis[i] = axis;
+            out.singular[i] = sing;
+            out.neighbourhood[i] = m;
+        }
+        let t3 = rt_config::clock::monotonic_ns();
+        self.times = StageTimes { dbscan_ns: t1 - t0, kmeans_ns: t2 - t1, svd_ns: t3 - t2 };
+        Ok(ClusterSummary { dbscan: summary, kept_clusters: kept, kmeans_iterations: iterations })
+    }
+}
+
+/// SVD of the neighbourhood (radius √r2) of the point of `pts` nearest to `q`:
+/// (v1, [σ1, σ2, σ3], neighbourhood size). Computed as the eigen-decomposition of XᵀX in f64.
+pub fn local_axis(pts: &[[f64; 3]], q: &[f64; 3], r2: f64) -> ([f64; 3], [f64; 3], u32) {
+    let d2 = |a: &[f64; 3], b: &[f64; 3]| (a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2);
+    let mut best = (f64::INFINITY, 0);
+    for (i, p) in pts.iter().enumerate() {
+        let d = d2(p, q);
+        if d < best.0 {
+            best = (d, i);
+        }
+    }
+    if pts.is_empty() {
+        return ([1.0, 0.0, 0.0], [0.0; 3], 0);
+    }
+    let pc = pts[best.1];
+    // Two passes: mean, then the scatter matrix of centred points (numerically as numpy).
+    let (mut sum, mut m) = ([0.0f64; 3], 0u32);
+    for p in pts {
+        if d2(p, &pc) < r2 {
+            sum[0] += p[0];
+            sum[1] += p[1];
+            sum[2] += p[2];
+            m += 1;
+        }
+    }
+    if m < 2 {
+        return ([1.0, 0.0, 0.0], [0.0; 3], m);
+    }
+    let mean = [sum[0] / m as f64, sum[1] / m as f64, sum[2] / m as f64];
+    let mut c = [[0.0f64; 3]; 3];
+    for p in pts {
+        if d2(p, &pc) < r2 {
+            let x = [p[0] - mean[0], p[1] - mean[1], p[2] - mean[2]];
+            for a in 0..3 {
+                for b in a..3 {
+                    c[a][b] += x[a] * x[b];
+                }
+            }
+        }
+    }
+    let mat = Matrix3::new(c[0][0], c[0][1], c[0][2], c[0][1], c[1][1], c[1][2], c[0][2], c[1][2], c[2][2]);
+    let eig = SymmetricEigen::new(mat);
+    let mut idx = [0usize, 1, 2];
+    idx.sort_by(|&a, &b| eig.eigenvalues[b].partial_cmp(&eig.eigenvalues[a]).unwrap_or(core::cmp::Ordering::Equal));
+    let v = eig.eigenvectors.column(idx[0]);
+    let mut axis = [v[0], v[1], v[2]];
+    let norm = (axis[0] * axis[0] + axis[1] * axis[1] + axis[2] * axis[2]).sqrt();
+    if norm > 0.0 {
+        axis = [axis[0] / norm, axis[1] / norm, axis[2] / norm];
+    }
+    // Canonical sign: the largest-magnitude component positive.
+    let big = (0..3).max_by(|&a, &b| axis[a].abs().partial_cmp(&axis[b].abs()).unwrap_or(core::cmp::Ordering::Equal)).unwrap_or(0);
+    if axis[big] < 0.0 {
+        axis = [-axis[0], -axis[1], -axis[2]];
+    }
+    let s = |k: usize| eig.eigenvalues[idx[k]].max(0.0).sqrt();
+    (axis, [s(0), s(1), s(2)], m)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn rope(n: usize) -> Vec<[f32; 3]> {
+        // Two separate arcs of a 10 mm rope.
+        let mut v = Vec::with_capacity(n);
+        let mut s = 12345u64;
+        let mut r = || {
+            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            ((s >> 40) as f32 / (1u64 << 24) as f32) - 0.5
+        };
+        for i in 0..n {
+            let t = i as f32 / n as f32;
+            let (x, y) = if i % 3 == 0 { (0.5 + 0.3 * t, 0.2 * (t * 6.0).sin()) } else { (0.2 * (t * 3.0).cos(), -0.3 + 0.4 * t) };
+            v.push([x + 0.01 * r(), y + 0.01 * r(), 0.005 + 0.01 * r()]);
+        }
+        v
+    }
+
+    #[test]
+    fn allocation_is_proportional_at_least_one_and_capped() {
+        let mut k = [0usize; 8];
+        RopeClusterer::allocate(&[900, 90, 10], 20, &mut k);
+        // Exact shares are 18, 1.8, 0.2: everyone gets one, the rest goes to the largest deficit.
+        assert_eq!(&k[..3], &[18, 1, 1]);
+        assert_eq!(k[..3].iter().sum::<usize>(), 20);
+        RopeClusterer::allocate(&[5, 5, 100], 20, &mut k);
+        assert_eq!(k[..3].iter().sum::<usize>(), 20);
+        assert!(k[0] >= 1 && k[1] >= 1 && k[0] <= 5);
+        RopeClusterer::allocate(&[2, 3], 20, &mut k);
+        assert_eq!(&k[..2], &[2, 3], "never more centres than points");
+        RopeClusterer::allocate(&[50, 50], 20, &mut k);
+        assert_eq!(&k[..2], &[10, 10]);
+    }
+
+    #[test]
+    fn shuffled_cloud_gives_the_same_keypoint_set() {
+        let cloud = rope(6000);
+        let mut shuffled = cloud.clone();
+        let mut s = 99u64;
+        for i in (1..shuffled.len()).rev() {
+            s = s.wrapping_mul(6364136223846793005).wrapping_add(1);
+            shuffled.swap(i, (s >> 33) as usize % (i + 1));
+        }
+        let p = ClusterParams::default();
+        let mut c = RopeClusterer::new(10_000);
+        let (mut a, mut b) = (Keypoints::default(), Keypoints::default());
+        c.run(&cloud, &p, &mut a).unwrap();
+        c.run(&shuffled, &p, &mut b).unwrap();
+        assert_eq!(a.count, 20);
+        assert_eq!(b.count, 20);
+        let key = |k: &Keypoints| {
+            let mut v: Vec<[f64; 3]> = k.position[..k.count].to_vec();
+            v.sort_by(|x, y| x.partial_cmp(y).unwrap());
+            v
+        };
+        for (x, y) in key(&a).iter().zip(key(&b).iter()) {
+            for d in 0..3 {
+                assert!((x[d] - y[d]).abs() < 1e-9, "{x:?} vs {y:?}");
+            }
+        }
+    }
+
+    #[test]
+    fn axis_follows_a_straight_rope_and_yaw_is_across_it() {
+        // A rope along +x with some thickness.
+        let pts: Vec<[f64; 3]> = (0..400)
+            .map(|i| [i as f64 * 0.0005, ((i * 7) % 11) as f64 * 0.0008 - 0.004, ((i * 3) % 5) as f64 * 0.001])
+            .collect();
+        let (axis, s, m) = local_axis(&pts, &[0.1, 0.0, 0.0], 0.02 * 0.02);
+        assert!(m > 50);
+        assert!(axis[0] > 0.99, "{axis:?}");
+        assert!(s[1] / s[0] < 0.3);
+        let yaw = grasp_yaw(&axis);
+        assert!((yaw.abs() - core::f64::consts::FRAC_PI_2).abs() < 0.1, "{yaw}");
+        assert!((grasp_yaw(&[0.0, 1.0, 0.0])).abs() < 1e-12);
+        assert!(wrap_half_pi(3.0).abs() <= core::f64::consts::FRAC_PI_2);
+    }
+
+    #[test]
+    fn bad_clouds_are_errors_not_keypoints() {
+        let p = ClusterParams::default();
+        let mut c = RopeClusterer::new(1000);
+        let mut k = Keypoints::default();
+        assert_eq!(c.run(&[], &p, &mut k), Err(KeypointError::Empty));
+        assert_eq!(c.run(&[[0.0; 3]; 5], &p, &mut k), Err(KeypointError::TooFewPoints(5, 20)));
+        // Sparse noise only.
+        let noise: Vec<[f32; 3]> = (0..100).map(|i| [i as f32 * 0.1, 0.0, 0.0]).collect();
+        assert_eq!(c.run(&noise, &p, &mut k), Err(KeypointError::AllNoise));
+        let mut nan = noise.clone();
+        nan[3][1] = f32::NAN;
+        assert!(matches!(c.run(&nan, &p, &mut k), Err(KeypointError::Dbscan(DbscanError::NonFinite { index: 3 }))));
+        assert_eq!(k.count, 0);
+        let big = vec![[0.0f32; 3]; 1001];
+        assert!(matches!(c.run(&big, &p, &mut k), Err(KeypointError::Dbscan(DbscanError::OverCapacity { .. }))));
+    }
+}
