@@ -116,3 +116,74 @@ pub fn record_from_bus(config: &Config, out: &Path, frames: usize, timeout: Dura
     }
     Ok(n)
 }
+
+/// Options of `hitch cluster`.
+#[derive(Debug, Clone)]
+pub struct ClusterOptions {
+    pub cloud: std::path::PathBuf,
+    pub labels_out: std::path::PathBuf,
+    pub keypoints_out: Option<std::path::PathBuf>,
+    pub axes_out: Option<std::path::PathBuf>,
+    pub keypoint_clusters_out: Option<std::path::PathBuf>,
+    /// uint8 core flags (1 = core point).
+    pub core_out: Option<std::path::PathBuf>,
+    pub params: hitch_perception::keypoints::ClusterParams,
+}
+
+/// `hitch cluster`: DBSCAN (and, when asked, K-means keypoints with SVD axes) on an N×3
+/// float32 `.npy` cloud. Returns a one-line JSON summary.
+pub fn cluster(o: &ClusterOptions) -> anyhow::Result<String> {
+    use hitch_perception::dbscan::Dbscan;
+    use hitch_perception::keypoints::{Keypoints, RopeClusterer};
+    let arr = hitch_npy::read::<f32>(&o.cloud)?;
+    arr.expect_shape(&o.cloud, &[None, Some(3)])?;
+    let pts: Vec<[f32; 3]> = arr.data.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
+    let n = pts.len();
+    let mut summary = serde_json::json!({ "points": n });
+    let labels: Vec<i32> = if o.keypoints_out.is_some() {
+        let mut c = RopeClusterer::new(n.max(1));
+        let mut kps = Keypoints::default();
+        let t0 = Instant::now();
+        let r = c.run(&pts, &o.params, &mut kps);
+        summary["total_ms"] = serde_json::json!(t0.elapsed().as_secs_f64() * 1e3);
+        let labels = c.labels(n).to_vec();
+        if let Some(p) = &o.core_out {
+            let core: Vec<u8> = c.core(n).iter().map(|&b| b as u8).collect();
+            hitch_npy::write::<u8>(p, &[n], &core)?;
+        }
+        let s = r?;
+        summary["clusters"] = serde_json::json!(s.dbscan.clusters);
+        summary["core"] = serde_json::json!(s.dbscan.core);
+        summary["noise"] = serde_json::json!(s.dbscan.noise);
+        summary["kept_clusters"] = serde_json::json!(s.kept_clusters);
+        summary["keypoints"] = serde_json::json!(kps.count);
+        let k = kps.count;
+        let flat = |v: &[[f64; 3]]| v.iter().flat_map(|p| p.iter().map(|&x| x as f32)).collect::<Vec<f32>>();
+        if let Some(p) = &o.keypoints_out {
+            hitch_npy::write::<f32>(p, &[k, 3], &flat(&kps.position[..k]))?;
+        }
+        if let Some(p) = &o.axes_out {
+            hitch_npy::write::<f32>(p, &[k, 3], &flat(&kps.axis[..k]))?;
+        }
+        if let Some(p) = &o.keypoint_clusters_out {
+            hitch_npy::write::<i32>(p, &[k], &kps.cluster[..k])?;
+        }
+        labels
+    } else {
+        let mut db = Dbscan::new(n.max(1), 1 << 22);
+        let (mut labels, mut core) = (vec![0i32; n], vec![false; n]);
+        let t0 = Instant::now();
+        let s = db.run(&pts, o.params.eps_m, o.params.min_samples, &mut labels, &mut core)?;
+        summary["dbscan_ms"] = serde_json::json!(t0.elapsed().as_secs_f64() * 1e3);
+        if let Some(p) = &o.core_out {
+            let core: Vec<u8> = core.iter().map(|&b| b as u8).collect();
+            hitch_npy::write::<u8>(p, &[n], &core)?;
+        }
+        summary["clusters"] = serde_json::json!(s.clusters);
+        summary["core"] = serde_json::json!(s.core);
+        summary["noise"] = serde_json::json!(s.noise);
+        labels
+    };
+    hitch_npy::write::<i32>(&o.labels_out, &[n], &labels)?;
+    Ok(summary.to_string())
+}

@@ -61,6 +61,41 @@ enum Cmd {
     },
     /// Merge the latency histograms of a run directory and print p50/p90/p99/p99.9/max.
     Latency { dir: PathBuf },
+    /// DBSCAN (+ K-means keypoints and SVD axes) on an N×3 float32 .npy cloud in metres.
+    Cluster {
+        #[arg(long)]
+        cloud: PathBuf,
+        #[arg(long, default_value_t = 0.015)]
+        eps: f64,
+        #[arg(long, default_value_t = 10)]
+        min_samples: usize,
+        /// int32 labels, −1 = noise (as scikit-learn writes them).
+        #[arg(long)]
+        labels_out: PathBuf,
+        /// K×3 float32 keypoints (runs K-means per cluster).
+        #[arg(long)]
+        keypoints_out: Option<PathBuf>,
+        /// K×3 float32 unit grasp axes (SVD), with --keypoints-out.
+        #[arg(long)]
+        axes_out: Option<PathBuf>,
+        /// K int32 DBSCAN cluster of each keypoint, with --keypoints-out.
+        #[arg(long)]
+        keypoint_clusters_out: Option<PathBuf>,
+        /// N uint8 core flags.
+        #[arg(long)]
+        core_out: Option<PathBuf>,
+        #[arg(long, default_value_t = 20)]
+        n_keypoints: usize,
+        #[arg(long, default_value_t = 30)]
+        min_cluster_points: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// K-means restarts per cluster (best inertia kept).
+        #[arg(long, default_value_t = 10)]
+        n_init: usize,
+        #[arg(long, default_value_t = 0.01)]
+        svd_radius: f64,
+    },
 }
 
 fn main() -> ExitCode {
@@ -131,6 +166,43 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 let n = hitch::record_from_bus(&cfg, &out, frames, Duration::from_secs_f64(timeout_s))?;
                 println!("recorded {n} frames to {}", out.display());
             }
+            Ok(ExitCode::SUCCESS)
+        }
+        Cmd::Cluster {
+            cloud,
+            eps,
+            min_samples,
+            labels_out,
+            keypoints_out,
+            axes_out,
+            keypoint_clusters_out,
+            core_out,
+            n_keypoints,
+            min_cluster_points,
+            seed,
+            n_init,
+            svd_radius,
+        } => {
+            let params = hitch_perception::keypoints::ClusterParams {
+                eps_m: eps,
+                min_samples,
+                min_cluster_points,
+                n_keypoints,
+                kmeans_seed: seed,
+                kmeans_n_init: n_init,
+                kmeans_max_iter: 300,
+                svd_radius_m: svd_radius,
+            };
+            let o = hitch::ClusterOptions {
+                cloud,
+                labels_out,
+                keypoints_out,
+                axes_out,
+                keypoint_clusters_out,
+                core_out,
+                params,
+            };
+            println!("{}", hitch::cluster(&o)?);
             Ok(ExitCode::SUCCESS)
         }
         Cmd::Latency { dir } => {

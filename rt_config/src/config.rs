@@ -215,21 +215,64 @@ fn yes() -> bool {
 }
 
 #[derive(Debug, Clone, Deserialize, PartialEq)]
-#[serde(deny_unknown_fields)]
+#[serde(deny_unknown_fields, default)]
 pub struct PerceptionConfig {
-    #[serde(default = "yes")]
     pub enabled: bool,
     /// Also publish the segmented rope cloud as a slice.
-    #[serde(default)]
     pub publish_cloud: bool,
-    #[serde(default)]
+    /// Valid depth band of the camera, m.
+    pub depth_min_m: f32,
+    pub depth_max_m: f32,
+    /// Rope colour: inclusive RGB box.
+    pub rope_rgb_min: [u8; 3],
+    pub rope_rgb_max: [u8; 3],
+    /// Calibrated table plane z in the base frame, m.
+    pub table_z_m: f64,
+    /// Height band above the table that can be rope, m.
+    pub min_height_m: f64,
+    pub max_height_m: f64,
+    /// Most rope points per frame; a frame with more is answered "over capacity".
+    pub max_points: usize,
+    pub dbscan_eps_m: f64,
+    pub dbscan_min_samples: usize,
+    /// Clusters smaller than this get no keypoint.
+    pub min_cluster_points: usize,
+    /// N_k.
+    pub n_keypoints: usize,
+    pub kmeans_seed: u64,
+    /// K-means restarts per cluster (k-means++ from different seeds; lowest inertia kept).
+    pub kmeans_n_init: usize,
+    pub kmeans_max_iter: usize,
+    /// Neighbourhood radius of the SVD grasp axis, m.
+    pub svd_radius_m: f64,
     pub rt: RtConfig,
     pub restart: Option<RestartPolicy>,
 }
 
 impl Default for PerceptionConfig {
     fn default() -> Self {
-        PerceptionConfig { enabled: true, publish_cloud: false, rt: RtConfig::default(), restart: None }
+        PerceptionConfig {
+            enabled: true,
+            publish_cloud: false,
+            depth_min_m: 0.15,
+            depth_max_m: 1.5,
+            rope_rgb_min: [0, 0, 100],
+            rope_rgb_max: [120, 170, 255],
+            table_z_m: 0.0,
+            min_height_m: 0.002,
+            max_height_m: 0.4,
+            max_points: 65_536,
+            dbscan_eps_m: 0.015,
+            dbscan_min_samples: 10,
+            min_cluster_points: 30,
+            n_keypoints: 20,
+            kmeans_seed: 0,
+            kmeans_n_init: 10,
+            kmeans_max_iter: 300,
+            svd_radius_m: 0.01,
+            rt: RtConfig::default(),
+            restart: None,
+        }
     }
 }
 
@@ -399,7 +442,29 @@ impl Config {
             _ => {}
         }
 
-        check_rt("perception.rt", &self.perception.rt)?;
+        let pc = &self.perception;
+        check_rt("perception.rt", &pc.rt)?;
+        if !(pc.depth_min_m.is_finite() && pc.depth_min_m >= 0.0 && pc.depth_max_m.is_finite() && pc.depth_max_m > pc.depth_min_m) {
+            return err("perception.depth_max_m", "need 0 <= depth_min_m < depth_max_m".into());
+        }
+        if (0..3).any(|c| pc.rope_rgb_min[c] > pc.rope_rgb_max[c]) {
+            return err("perception.rope_rgb_max", "each channel must be >= rope_rgb_min".into());
+        }
+        if !(pc.table_z_m.is_finite() && pc.min_height_m.is_finite() && pc.max_height_m.is_finite() && pc.max_height_m > pc.min_height_m) {
+            return err("perception.max_height_m", "need finite heights with min_height_m < max_height_m".into());
+        }
+        in_range("perception.max_points", pc.max_points as u64, 100, 1 << 20)?;
+        if !(pc.dbscan_eps_m.is_finite() && (0.001..=0.2).contains(&pc.dbscan_eps_m)) {
+            return err("perception.dbscan_eps_m", format!("{} is outside 0.001..=0.2", pc.dbscan_eps_m));
+        }
+        in_range("perception.dbscan_min_samples", pc.dbscan_min_samples as u64, 1, 1000)?;
+        in_range("perception.min_cluster_points", pc.min_cluster_points as u64, 1, 100_000)?;
+        in_range("perception.n_keypoints", pc.n_keypoints as u64, 1, 32)?;
+        in_range("perception.kmeans_n_init", pc.kmeans_n_init as u64, 1, 100)?;
+        in_range("perception.kmeans_max_iter", pc.kmeans_max_iter as u64, 1, 10_000)?;
+        if !(pc.svd_radius_m.is_finite() && (0.001..=0.1).contains(&pc.svd_radius_m)) {
+            return err("perception.svd_radius_m", format!("{} is outside 0.001..=0.1", pc.svd_radius_m));
+        }
         if let Some(r) = &self.perception.restart {
             check_restart("perception.restart", r)?;
         }

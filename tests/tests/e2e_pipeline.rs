@@ -47,8 +47,11 @@ fn recorded_sequence_flows_through_every_process_and_shuts_down_cleanly() {
             frames.insert(f.header.seq, f.header.t_capture_ns);
         }
         while let Some(k) = kp_sub.receive().unwrap() {
-            assert_eq!(k.status_code(), KeypointStatus::NotImplemented, "{:?}", k.detail);
-            assert_eq!(k.count, 0, "no fake keypoints");
+            // The synthetic recording shows a whole rope on the table: every frame gives N_k
+            // keypoints on it.
+            assert_eq!(k.status_code(), KeypointStatus::Valid, "{:?}", k.detail);
+            assert_eq!(k.count, 20);
+            assert!(k.positions_base_m[..20].iter().all(|p| p[2] > 0.0 && p[2] < 0.03), "keypoints off the table");
             kps.insert(k.header.seq, (k.frame_seq, k.header.t_capture_ns));
         }
         while let Some(a) = act_sub.receive().unwrap() {
@@ -119,6 +122,10 @@ fn recorded_sequence_flows_through_every_process_and_shuts_down_cleanly() {
         ("capture", "publish"),
         ("capture", "age_at_publish"),
         ("perception", "input_age"),
+        ("perception", "segment"),
+        ("perception", "dbscan"),
+        ("perception", "kmeans"),
+        ("perception", "svd"),
         ("perception", "total"),
         ("perception", "output_age"),
         ("inference", "input_age"),

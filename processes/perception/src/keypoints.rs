@@ -21,6 +21,8 @@ pub struct ClusterParams {
     pub min_cluster_points: usize,
     pub n_keypoints: usize,
     pub kmeans_seed: u64,
+    /// K-means runs from different k-means++ seeds per cluster; the lowest inertia wins.
+    pub kmeans_n_init: usize,
     pub kmeans_max_iter: usize,
     pub svd_radius_m: f64,
 }
@@ -33,6 +35,7 @@ impl Default for ClusterParams {
             min_cluster_points: 30,
             n_keypoints: shared_types::N_KEYPOINTS,
             kmeans_seed: 0,
+            kmeans_n_init: 10,
             kmeans_max_iter: 300,
             svd_radius_m: 0.01,
         }
@@ -137,6 +140,7 @@ pub struct RopeClusterer {
     cluster_pts: Vec<[f64; 3]>,
     cluster_starts: Vec<(i32, u32, u32)>,
     centers: [[f64; 3]; KEYPOINT_CAPACITY],
+    trial: [[f64; 3]; KEYPOINT_CAPACITY],
     times: StageTimes,
 }
 
@@ -152,6 +156,7 @@ impl RopeClusterer {
             cluster_pts: Vec::with_capacity(capacity),
             cluster_starts: Vec::with_capacity(capacity),
             centers: [[0.0; 3]; KEYPOINT_CAPACITY],
+            trial: [[0.0; 3]; KEYPOINT_CAPACITY],
             times: StageTimes::default(),
         }
     }
@@ -279,9 +284,16 @@ impl RopeClusterer {
         for (j, &(id, start, len)) in self.cluster_starts.iter().enumerate() {
             let pts = &self.cluster_pts[start as usize..(start + len) as usize];
             let k = k_of[j];
-            let seed = p.kmeans_seed ^ (j as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15);
-            let r = self.kmeans.run(pts, k, seed, p.kmeans_max_iter, &mut self.centers[..k]);
-            iterations += r.iterations;
+            let mut best = f64::INFINITY;
+            for init in 0..p.kmeans_n_init.max(1) {
+                let seed = p.kmeans_seed ^ ((j * 1009 + init) as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+                let r = self.kmeans.run(pts, k, seed, p.kmeans_max_iter, &mut self.trial[..k]);
+                iterations += r.iterations;
+                if r.inertia < best {
+                    best = r.inertia;
+                    self.centers[..k].copy_from_slice(&self.trial[..k]);
+                }
+            }
             for c in 0..k {
                 out.position[kp] = self.centers[c];
                 out.cluster[kp] = id;

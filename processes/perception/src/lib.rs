@@ -1,18 +1,26 @@
 //! Perception process: RGB-D frame → keypoint set (`robohitch/perception/keypoints`).
 //!
-//! Every frame gets exactly one keypoint set with the frame's `seq` and capture time, valid or
-//! with the reason it is not. Until the rope estimator lands (segmentation → DBSCAN → K-means →
-//! SVD), frames that pass the input checks are answered `NotImplemented` with no keypoints: no
-//! fake outputs.
+//! The paper's rope state estimation (section IV): segmentation ([`segment`]) → base-frame rope
+//! cloud → DBSCAN ([`dbscan`]) → K-means per cluster ([`kmeans`]) → N_k = 20 disordered keypoints
+//! → SVD grasp axis per keypoint ([`keypoints`]). Every frame gets exactly one keypoint set with
+//! the frame's `seq` and capture time: valid, or invalid with the reason (bad frame, no rope,
+//! too few rope points, all noise, over capacity) and no keypoints — never a stale set.
 //!
 //! Only the newest frame is processed when several are waiting (a stale frame is worth less than
-//! a fresh one); skipped frames are counted in the heartbeat's `errors`-free `inputs_received`.
-//! Stages recorded: `input_age` (receive − capture), `total` (compute), `output_age`
-//! (publish − capture).
+//! a fresh one). Stages recorded: `input_age` (receive − capture), `segment`, `dbscan`, `kmeans`,
+//! `svd`, `total` (compute), `output_age` (publish − capture).
+
+pub mod dbscan;
+pub mod keypoints;
+pub mod kmeans;
+pub mod segment;
 
 use hitch_bus::shutdown_requested;
 use hitch_runtime::Context;
+use keypoints::{grasp_yaw, ClusterParams, KeypointError, Keypoints, RopeClusterer};
 use rt_config::clock::monotonic_ns;
+use rt_config::PerceptionConfig;
+use segment::{RayTable, SegmentParams};
 use shared_types::{services, HealthState, KeypointSetV1, KeypointStatus, RgbdFrameV1, IMAGE_HEIGHT_PX, IMAGE_WIDTH_PX};
 use std::time::Duration;
 
@@ -33,28 +41,137 @@ pub fn check_frame(f: &RgbdFrameV1) -> Result<(), (KeypointStatus, &'static str)
     Ok(())
 }
 
-/// Fills the keypoint answer for one frame (allocation-free).
-pub fn answer_frame(f: &RgbdFrameV1, out: &mut KeypointSetV1) {
-    out.header.t_capture_ns = f.header.t_capture_ns;
-    out.frame_seq = f.header.seq;
-    out.intrinsics = f.intrinsics;
-    out.base_from_camera = f.base_from_camera;
-    out.count = 0;
-    match check_frame(f) {
-        Err((status, why)) => {
-            out.status = status as u32;
-            out.detail.set(why);
-        }
-        Ok(()) => {
-            out.status = KeypointStatus::NotImplemented as u32;
-            out.detail.set("rope keypoint estimator not implemented yet");
-        }
-    }
+/// Per-stage compute times of one frame, ns.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct FrameTimes {
+    pub segment_ns: u64,
+    pub dbscan_ns: u64,
+    pub kmeans_ns: u64,
+    pub svd_ns: u64,
+    pub total_ns: u64,
 }
 
-pub mod dbscan;
-pub mod keypoints;
-pub mod kmeans;
+/// Frame → keypoint set, with every buffer allocated up front.
+pub struct RopeEstimator {
+    seg: SegmentParams,
+    params: ClusterParams,
+    rays: RayTable,
+    cloud: Vec<[f32; 3]>,
+    clusterer: RopeClusterer,
+    kps: Keypoints,
+}
+
+impl RopeEstimator {
+    pub fn new(cfg: &PerceptionConfig) -> RopeEstimator {
+        RopeEstimator {
+            seg: SegmentParams {
+                depth_min_m: cfg.depth_min_m,
+                depth_max_m: cfg.depth_max_m,
+                rope_rgb_min: cfg.rope_rgb_min,
+                rope_rgb_max: cfg.rope_rgb_max,
+                table_z_m: cfg.table_z_m,
+                min_height_m: cfg.min_height_m,
+                max_height_m: cfg.max_height_m,
+            },
+            params: ClusterParams {
+                eps_m: cfg.dbscan_eps_m,
+                min_samples: cfg.dbscan_min_samples,
+                min_cluster_points: cfg.min_cluster_points,
+                n_keypoints: cfg.n_keypoints,
+                kmeans_seed: cfg.kmeans_seed,
+                kmeans_n_init: cfg.kmeans_n_init,
+                kmeans_max_iter: cfg.kmeans_max_iter,
+                svd_radius_m: cfg.svd_radius_m,
+            },
+            rays: RayTable::new(),
+            cloud: Vec::with_capacity(cfg.max_points),
+            clusterer: RopeClusterer::new(cfg.max_points),
+            kps: Keypoints::default(),
+        }
+    }
+
+    /// The base-frame rope cloud of the last frame.
+    pub fn cloud(&self) -> &[[f32; 3]] {
+        &self.cloud
+    }
+
+    pub fn keypoints(&self) -> &Keypoints {
+        &self.kps
+    }
+
+    /// Fills `out` (a zeroed sample) for `f`. Allocation-free after the first frame of a camera.
+    pub fn estimate(&mut self, f: &RgbdFrameV1, out: &mut KeypointSetV1) -> FrameTimes {
+        let t0 = monotonic_ns();
+        out.header.t_capture_ns = f.header.t_capture_ns;
+        out.frame_seq = f.header.seq;
+        out.intrinsics = f.intrinsics;
+        out.base_from_camera = f.base_from_camera;
+        out.count = 0;
+        let mut times = FrameTimes::default();
+        let fail = |out: &mut KeypointSetV1, status: KeypointStatus, why: &str| {
+            out.status = status as u32;
+            out.count = 0;
+            out.detail.set(why);
+        };
+        if let Err((status, why)) = check_frame(f) {
+            fail(out, status, why);
+            times.total_ns = monotonic_ns() - t0;
+            return times;
+        }
+        self.rays.ensure(&f.intrinsics);
+        let seg = segment::segment(f, &self.rays, &self.seg, &mut self.cloud);
+        let t1 = monotonic_ns();
+        times.segment_ns = t1 - t0;
+        out.rope_point_count = seg.points;
+        if seg.over_capacity {
+            fail(out, KeypointStatus::OverCapacity, "more rope points than perception.max_points");
+            times.total_ns = t1 - t0;
+            return times;
+        }
+        let result = self.clusterer.run(&self.cloud, &self.params, &mut self.kps);
+        let st = self.clusterer.times();
+        times.dbscan_ns = st.dbscan_ns;
+        times.kmeans_ns = st.kmeans_ns;
+        times.svd_ns = st.svd_ns;
+        match result {
+            Ok(summary) => {
+                out.cluster_count = summary.kept_clusters as u32;
+                let k = self.kps.count;
+                for i in 0..k {
+                    let p = self.kps.position[i];
+                    out.positions_base_m[i] = [p[0] as f32, p[1] as f32, p[2] as f32];
+                    let a = self.kps.axis[i];
+                    out.grasp_axis_base[i] = [a[0] as f32, a[1] as f32, a[2] as f32];
+                    out.axis_singular_ratio[i] = self.kps.singular_ratio(i) as f32;
+                    out.grasp_yaw_rad[i] = grasp_yaw(&a) as f32;
+                    let pc = segment::to_camera(&f.base_from_camera, p);
+                    let uv = segment::project(&f.intrinsics, pc).unwrap_or([-1.0, -1.0]);
+                    out.pixel_uv[i] = [uv[0] as f32, uv[1] as f32];
+                }
+                out.count = k as u32;
+                out.status = KeypointStatus::Valid as u32;
+                out.detail.set("");
+            }
+            Err(e) => {
+                let (status, why) = match e {
+                    KeypointError::Empty => (KeypointStatus::NoRopePoints, "no rope pixels in the frame"),
+                    KeypointError::TooFewPoints(..) => (KeypointStatus::TooFewRopePoints, "fewer rope points than keypoints"),
+                    KeypointError::AllNoise => (KeypointStatus::AllNoise, "rope points are all noise or tiny clusters"),
+                    KeypointError::Dbscan(dbscan::DbscanError::OverCapacity { .. }) => {
+                        (KeypointStatus::OverCapacity, "more rope points than capacity")
+                    }
+                    KeypointError::Dbscan(dbscan::DbscanError::NonFinite { .. }) => {
+                        (KeypointStatus::NonFinite, "non-finite rope points")
+                    }
+                    _ => (KeypointStatus::InvalidFrame, "clustering failed (grid too fine for the extent)"),
+                };
+                fail(out, status, why);
+            }
+        }
+        times.total_ns = monotonic_ns() - t0;
+        times
+    }
+}
 
 pub fn run(ctx: &mut Context) -> anyhow::Result<()> {
     let frames = ctx.bus.subscriber::<RgbdFrameV1>(services::CAMERA_RGBD)?;
@@ -62,9 +179,14 @@ pub fn run(ctx: &mut Context) -> anyhow::Result<()> {
     let mut heartbeat = ctx.heartbeat()?;
     let mut flush = ctx.flush_schedule();
     let st_in = ctx.hist.stage("input_age")?;
+    let st_seg = ctx.hist.stage("segment")?;
+    let st_db = ctx.hist.stage("dbscan")?;
+    let st_km = ctx.hist.stage("kmeans")?;
+    let st_svd = ctx.hist.stage("svd")?;
     let st_total = ctx.hist.stage("total")?;
     let st_out = ctx.hist.stage("output_age")?;
-    heartbeat.set(HealthState::NotImplemented, "frames checked; keypoint estimator not implemented");
+    let mut estimator = RopeEstimator::new(&ctx.config.perception);
+    heartbeat.set(HealthState::Ok, "waiting for frames");
     let wait = Duration::from_millis(ctx.config.run.heartbeat_period_ms);
 
     while !shutdown_requested() {
@@ -74,10 +196,24 @@ pub fn run(ctx: &mut Context) -> anyhow::Result<()> {
             ctx.hist.record(st_in, t_in.saturating_sub(frame.header.t_capture_ns));
             heartbeat.inputs_received += 1;
             heartbeat.last_input_seq = frame.header.seq;
-            match publisher.publish(|out| answer_frame(&frame, out)) {
+            let mut times = FrameTimes::default();
+            let mut status = KeypointStatus::Unset;
+            match publisher.publish(|out| {
+                times = estimator.estimate(&frame, out);
+                status = out.status_code();
+            }) {
                 Ok(_) => {
                     let t_out = monotonic_ns();
-                    ctx.hist.record(st_total, t_out - t_in);
+                    if status == KeypointStatus::Valid {
+                        ctx.hist.record(st_seg, times.segment_ns);
+                        ctx.hist.record(st_db, times.dbscan_ns);
+                        ctx.hist.record(st_km, times.kmeans_ns);
+                        ctx.hist.record(st_svd, times.svd_ns);
+                        heartbeat.set(HealthState::Ok, "keypoints valid");
+                    } else {
+                        heartbeat.set(HealthState::Degraded, status.describe());
+                    }
+                    ctx.hist.record(st_total, times.total_ns);
                     ctx.hist.record(st_out, t_out.saturating_sub(frame.header.t_capture_ns));
                     heartbeat.outputs_published += 1;
                 }
@@ -114,40 +250,159 @@ mod tests {
         f
     }
 
-    fn answer(f: &RgbdFrameV1) -> KeypointSetV1 {
+    /// A synthetic rope-on-table frame (the recording generator's renderer).
+    fn rope_frame(seed: u64) -> Box<RgbdFrameV1> {
+        let mut f = frame();
+        let mut rgb = vec![0u8; shared_types::IMAGE_PIXELS * 3];
+        let mut depth = vec![0u16; shared_types::IMAGE_PIXELS];
+        synthetic_render(seed, &mut rgb, &mut depth, &mut f);
+        f
+    }
+
+    fn synthetic_render(seed: u64, rgb: &mut [u8], depth: &mut [u16], f: &mut RgbdFrameV1) {
+        // Local copy of the capture crate's synthetic scene: camera 0.6 m above a table, looking
+        // down, a 10 mm blue rope in a smooth curve.
+        let k = f.intrinsics;
+        f.base_from_camera =
+            Pose { rotation: [[0.0, -1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, -1.0]], translation_m: [0.55, 0.0, 0.6] };
+        let h = 0.6f64;
+        let table = (h / 0.00025) as u16;
+        for i in 0..shared_types::IMAGE_PIXELS {
+            rgb[3 * i..3 * i + 3].copy_from_slice(&[180, 145, 100]);
+            depth[i] = table;
+        }
+        let a = 0.1 + 0.01 * (seed % 5) as f64;
+        for s in 0..2000 {
+            let t = s as f64 / 2000.0;
+            let (x, y) = (0.55 + a * (t * 7.0).sin(), -0.18 + 0.36 * t);
+            // camera coords of the base point (x, y, 0.005): x_c = −(y − 0), y_c = −(x − 0.55)
+            let (xc, yc, zc) = (-(y), -(x - 0.55), h - 0.008);
+            let u = (k.fx_px as f64 * xc / zc + k.cx_px as f64).round() as i64;
+            let v = (k.fy_px as f64 * yc / zc + k.cy_px as f64).round() as i64;
+            for dv in -4..=4i64 {
+                for du in -4..=4i64 {
+                    if du * du + dv * dv > 16 {
+                        continue;
+                    }
+                    let (uu, vv) = (u + du, v + dv);
+                    if uu < 0 || vv < 0 || uu >= 640 || vv >= 480 {
+                        continue;
+                    }
+                    let i = vv as usize * 640 + uu as usize;
+                    rgb[3 * i..3 * i + 3].copy_from_slice(&[40, 90, 210]);
+                    depth[i] = (zc / 0.00025) as u16;
+                }
+            }
+        }
+        f.rgb.copy_from_slice(rgb);
+        f.depth.copy_from_slice(depth);
+    }
+
+    fn estimate(f: &RgbdFrameV1, cfg: &PerceptionConfig) -> KeypointSetV1 {
+        let mut e = RopeEstimator::new(cfg);
         // SAFETY: all-zero is a valid KeypointSetV1.
         let mut out: KeypointSetV1 = unsafe { core::mem::zeroed() };
-        answer_frame(f, &mut out);
+        e.estimate(f, &mut out);
         out
     }
 
     #[test]
-    fn good_frame_is_answered_not_implemented_with_its_seq_and_time() {
-        let out = answer(&frame());
-        assert_eq!(out.status_code(), KeypointStatus::NotImplemented);
-        assert_eq!(out.count, 0);
+    fn rope_frame_gives_20_keypoints_on_the_rope_with_axes() {
+        let f = rope_frame(1);
+        let out = estimate(&f, &PerceptionConfig::default());
+        assert_eq!(out.status_code(), KeypointStatus::Valid, "{}", out.detail);
+        assert_eq!(out.count, 20);
         assert_eq!(out.frame_seq, 7);
         assert_eq!(out.header.t_capture_ns, 123);
+        for i in 0..20 {
+            let p = out.positions_base_m[i];
+            assert!((p[2] - 0.008).abs() < 0.003, "keypoint {i} height {}", p[2]);
+            assert!(p[0] > 0.4 && p[0] < 0.7 && p[1].abs() < 0.2, "{p:?}");
+            let a = out.grasp_axis_base[i];
+            assert!(((a[0] * a[0] + a[1] * a[1] + a[2] * a[2]).sqrt() - 1.0).abs() < 1e-4);
+            assert!(out.grasp_yaw_rad[i].abs() <= core::f32::consts::FRAC_PI_2 + 1e-6);
+            let uv = out.pixel_uv[i];
+            assert!(uv[0] >= 0.0 && uv[0] < 640.0 && uv[1] >= 0.0 && uv[1] < 480.0, "{uv:?}");
+        }
     }
 
     #[test]
     fn bad_frames_are_answered_invalid_with_a_reason() {
-        let mut f = frame();
+        let cfg = PerceptionConfig::default();
+        let mut f = rope_frame(2);
         f.depth_unit_m = f32::NAN;
-        assert_eq!(answer(&f).status_code(), KeypointStatus::InvalidFrame);
-        let mut f = frame();
+        assert_eq!(estimate(&f, &cfg).status_code(), KeypointStatus::InvalidFrame);
+        let mut f = rope_frame(2);
         f.intrinsics.fx_px = f32::INFINITY;
-        let out = answer(&f);
+        let out = estimate(&f, &cfg);
         assert_eq!(out.status_code(), KeypointStatus::InvalidFrame);
         assert!(out.detail.as_str().contains("intrinsics"));
-        let mut f = frame();
+        let mut f = rope_frame(2);
         f.flags = 0;
-        assert_eq!(answer(&f).status_code(), KeypointStatus::NoPose);
-        let mut f = frame();
-        f.base_from_camera.rotation[0][0] = 3.0;
-        assert_eq!(answer(&f).status_code(), KeypointStatus::NoPose);
-        let mut f = frame();
+        assert_eq!(estimate(&f, &cfg).status_code(), KeypointStatus::NoPose);
+        let mut f = rope_frame(2);
+        f.base_from_camera.translation_m[0] = f64::NAN;
+        assert_eq!(estimate(&f, &cfg).status_code(), KeypointStatus::NoPose);
+        let mut f = rope_frame(2);
         f.width_px = 320;
-        assert_eq!(answer(&f).status_code(), KeypointStatus::InvalidFrame);
+        assert_eq!(estimate(&f, &cfg).status_code(), KeypointStatus::InvalidFrame);
+        // All depth missing (zero = no return): no rope points.
+        let mut f = rope_frame(2);
+        f.depth.fill(0);
+        let out = estimate(&f, &cfg);
+        assert_eq!(out.status_code(), KeypointStatus::NoRopePoints);
+        assert_eq!(out.count, 0);
+        // Empty scene.
+        let f = frame();
+        assert_eq!(estimate(&f, &cfg).status_code(), KeypointStatus::NoRopePoints);
+        // Only a few rope pixels.
+        let mut f = rope_frame(2);
+        let keep = 12;
+        let mut seen = 0;
+        for i in 0..shared_types::IMAGE_PIXELS {
+            if f.rgb[3 * i + 2] == 210 {
+                seen += 1;
+                if seen > keep {
+                    f.rgb[3 * i..3 * i + 3].copy_from_slice(&[180, 145, 100]);
+                }
+            }
+        }
+        assert_eq!(estimate(&f, &cfg).status_code(), KeypointStatus::TooFewRopePoints);
+        // More rope points than capacity.
+        let small = PerceptionConfig { max_points: 500, ..cfg.clone() };
+        let out = estimate(&rope_frame(2), &small);
+        assert_eq!(out.status_code(), KeypointStatus::OverCapacity);
+        assert_eq!(out.count, 0);
+        // Speckle only: isolated rope-coloured pixels far apart → all noise.
+        let mut f = frame();
+        f.base_from_camera = rope_frame(2).base_from_camera;
+        for i in 0..shared_types::IMAGE_PIXELS {
+            f.depth[i] = 2360;
+            if i % 4099 == 0 {
+                f.rgb[3 * i..3 * i + 3].copy_from_slice(&[40, 90, 210]);
+            }
+        }
+        assert_eq!(estimate(&f, &cfg).status_code(), KeypointStatus::AllNoise);
+    }
+
+    #[test]
+    fn after_a_bad_frame_the_next_good_frame_is_served_fresh() {
+        let cfg = PerceptionConfig::default();
+        let mut e = RopeEstimator::new(&cfg);
+        let mut out: KeypointSetV1 = unsafe { core::mem::zeroed() };
+        let mut bad = rope_frame(3);
+        bad.depth.fill(0);
+        bad.header.seq = 1;
+        e.estimate(&bad, &mut out);
+        assert_eq!(out.status_code(), KeypointStatus::NoRopePoints);
+        let mut good = rope_frame(3);
+        good.header.seq = 2;
+        let mut out2: KeypointSetV1 = unsafe { core::mem::zeroed() };
+        e.estimate(&good, &mut out2);
+        assert_eq!((out2.status_code(), out2.frame_seq, out2.count), (KeypointStatus::Valid, 2, 20));
+        // And a bad one after a good one never reuses the old keypoints.
+        let mut out3: KeypointSetV1 = unsafe { core::mem::zeroed() };
+        e.estimate(&bad, &mut out3);
+        assert_eq!((out3.status_code(), out3.count), (KeypointStatus::NoRopePoints, 0));
     }
 }
