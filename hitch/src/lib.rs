@@ -156,6 +156,7 @@ pub fn cluster(o: &ClusterOptions) -> anyhow::Result<String> {
         summary["core"] = serde_json::json!(s.dbscan.core);
         summary["noise"] = serde_json::json!(s.dbscan.noise);
         summary["kept_clusters"] = serde_json::json!(s.kept_clusters);
+        summary["kmeans_iterations"] = serde_json::json!(s.kmeans_iterations);
         summary["keypoints"] = serde_json::json!(kps.count);
         let k = kps.count;
         let flat = |v: &[[f64; 3]]| v.iter().flat_map(|p| p.iter().map(|&x| x as f32)).collect::<Vec<f32>>();

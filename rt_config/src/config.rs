@@ -267,7 +267,7 @@ impl Default for PerceptionConfig {
             min_cluster_points: 30,
             n_keypoints: 20,
             kmeans_seed: 0,
-            kmeans_n_init: 10,
+            kmeans_n_init: 20,
             kmeans_max_iter: 300,
             svd_radius_m: 0.01,
             rt: RtConfig::default(),
@@ -444,6 +444,9 @@ impl Config {
 
         let pc = &self.perception;
         check_rt("perception.rt", &pc.rt)?;
+        if pc.publish_cloud {
+            return err("perception.publish_cloud", "publishing the rope cloud slice is not implemented yet".into());
+        }
         if !(pc.depth_min_m.is_finite() && pc.depth_min_m >= 0.0 && pc.depth_max_m.is_finite() && pc.depth_max_m > pc.depth_min_m) {
             return err("perception.depth_max_m", "need 0 <= depth_min_m < depth_max_m".into());
         }

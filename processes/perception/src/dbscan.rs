@@ -64,6 +64,11 @@ pub struct Dbscan {
     parent: Vec<u32>,
     cell_label: Vec<i32>,
     nx: usize,
+    ny: usize,
+    lo: [f64; 3],
+    inv_side: f64,
+    side: f64,
+    n_last: usize,
 }
 
 /// Result of one run, in input order.
@@ -95,6 +100,11 @@ impl Dbscan {
             parent: Vec::with_capacity(capacity),
             cell_label: Vec::with_capacity(capacity),
             nx: 0,
+            ny: 0,
+            lo: [0.0; 3],
+            inv_side: 0.0,
+            side: 0.0,
+            n_last: 0,
         }
     }
 
@@ -123,6 +133,14 @@ impl Dbscan {
             return Err(DbscanError::OverCapacity { n, capacity: self.capacity });
         }
         assert!(labels.len() >= n && core.len() >= n, "output slices shorter than the cloud");
+        // The grid of the previous run stayed queryable until now: clear what it touched.
+        for &c in &self.col_touched {
+            self.col_start[c as usize] = 0;
+            self.col_len[c as usize] = 0;
+        }
+        self.col_touched.clear();
+        self.cells.clear();
+        self.n_last = 0;
         if n == 0 {
             return Ok(DbscanSummary { clusters: 0, core: 0, noise: 0 });
         }
@@ -161,6 +179,10 @@ impl Dbscan {
         }
         let ny_u = ny as usize;
         self.nx = nx as usize;
+        self.ny = ny_u;
+        self.lo = lo;
+        self.inv_side = inv;
+        self.side = side;
 
         // Group points by column (counting sort), then by z within each column.
         self.col_touched.clear();
@@ -192,12 +214,8 @@ impl Dbscan {
             let c = self.col_touched[ci] as usize;
             let (s, l) = (self.col_start[c] as usize, self.col_len[c] as usize);
             let cz = &self.cz;
-            // Ties broken by coordinates, not input index: the grid order is canonical, so
-            // everything seeded from it (k-means++) is independent of the input order.
-            self.sorted[s..s + l].sort_unstable_by_key(|&i| {
-                let p = points[i as usize];
-                (cz[i as usize], p[0].to_bits(), p[1].to_bits(), p[2].to_bits())
-            });
+            // Order inside a cell does not matter to anyone (k-means seeds from per-cell sums).
+            self.sorted[s..s + l].sort_unstable_by_key(|&i| cz[i as usize]);
             let first_cell = self.cells.len() as u32;
             let mut j = s;
             while j < s + l {
@@ -337,18 +355,102 @@ impl Dbscan {
             }
         }
 
-        // Reset the column tables for the next run (only the touched entries).
-        for &c in &self.col_touched {
-            self.col_start[c as usize] = 0;
-            self.col_len[c as usize] = 0;
-        }
+        self.n_last = n;
         Ok(DbscanSummary { clusters: clusters as usize, core: n_core, noise: n_noise })
     }
 
-    /// Input indices of the last run's points in grid order (canonical: the same for any
-    /// permutation of the input).
-    pub fn grid_order(&self, n: usize) -> &[u32] {
-        &self.sorted[..n]
+    /// Input indices of the last run's points in grid order: cells in (x, y, z) order, which is
+    /// the same for any permutation of the input (the order inside a cell is not).
+    pub fn grid_order(&self) -> &[u32] {
+        &self.sorted[..self.n_last]
+    }
+
+    /// Cells of the last run in grid order, as ranges of [`grid_order`](Self::grid_order).
+    pub fn cell_ranges(&self) -> impl Iterator<Item = core::ops::Range<usize>> + '_ {
+        self.cells.iter().map(|c| c.start as usize..(c.start + c.len) as usize)
+    }
+
+    fn cell_coords(&self, q: &[f64; 3]) -> [i64; 3] {
+        [0, 1, 2].map(|k| ((q[k] - self.lo[k]) * self.inv_side).floor() as i64)
+    }
+
+    /// Visits the cells whose (x, y, z) cell coordinates lie in `[lo, hi]` (inclusive) and that
+    /// satisfy `keep`, calling `f(cell)`.
+    fn visit_box(&self, lo: [i64; 3], hi: [i64; 3], keep: impl Fn(i64, i64, i64) -> bool, mut f: impl FnMut(&Cell)) {
+        let (nx, ny) = (self.nx as i64, self.ny as i64);
+        for x in lo[0].max(0)..=hi[0].min(nx - 1) {
+            for y in lo[1].max(0)..=hi[1].min(ny - 1) {
+                let c = (x * ny + y) as usize;
+                let (s, l) = (self.col_start[c] as usize, self.col_len[c] as usize);
+                for cell in &self.cells[s..s + l] {
+                    let z = cell.key_z as i64;
+                    if z < lo[2] {
+                        continue;
+                    }
+                    if z > hi[2] {
+                        break;
+                    }
+                    if keep(x, y, z) {
+                        f(cell);
+                    }
+                }
+            }
+        }
+    }
+
+    /// Nearest point of the last run to `q` among those `accept` admits (by input index):
+    /// (input index, squared distance). Searches rings of cells outwards, up to `max_rings`.
+    pub fn nearest(&self, q: &[f64; 3], accept: impl Fn(u32) -> bool, max_rings: i64) -> Option<(u32, f64)> {
+        if self.n_last == 0 {
+            return None;
+        }
+        let c = self.cell_coords(q);
+        let mut best: Option<(u32, f64)> = None;
+        for ring in 0..=max_rings {
+            let lo = [c[0] - ring, c[1] - ring, c[2] - ring];
+            let hi = [c[0] + ring, c[1] + ring, c[2] + ring];
+            let shell = |x: i64, y: i64, z: i64| (x - c[0]).abs().max((y - c[1]).abs()).max((z - c[2]).abs()) == ring;
+            self.visit_box(lo, hi, shell, |cell| {
+                for j in cell.start as usize..(cell.start + cell.len) as usize {
+                    let i = self.sorted[j];
+                    if !accept(i) {
+                        continue;
+                    }
+                    let d = dist2(q, &self.sorted_xyz[j]);
+                    if best.is_none_or(|b| d < b.1) {
+                        best = Some((i, d));
+                    }
+                }
+            });
+            // Points beyond this ring are at least ring·side away from q.
+            if let Some(b) = best {
+                let reach = ring as f64 * self.side;
+                if b.1 <= reach * reach {
+                    break;
+                }
+            }
+        }
+        best
+    }
+
+    /// Calls `f(input index, point)` for every point of the last run with ‖p − c‖ < r.
+    pub fn for_each_within(&self, c: &[f64; 3], r: f64, mut f: impl FnMut(u32, &[f64; 3])) {
+        if self.n_last == 0 {
+            return;
+        }
+        let cc = self.cell_coords(c);
+        let reach = (r * self.inv_side).ceil() as i64;
+        let r2 = r * r;
+        let lo = [cc[0] - reach, cc[1] - reach, cc[2] - reach];
+        let hi = [cc[0] + reach, cc[1] + reach, cc[2] + reach];
+        self.visit_box(lo, hi, |_, _, _| true, |cell| {
+            for j in cell.start as usize..(cell.start + cell.len) as usize {
+                let p = &self.sorted_xyz[j];
+                if dist2(c, p) < r2 {
+                    f(self.sorted[j], p);
+                }
+            }
+        });
     }
 
     /// Calls `f(self, neighbour_cell)` for every non-empty cell within ±2 in x, y, z of `ci`

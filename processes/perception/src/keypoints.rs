@@ -35,7 +35,7 @@ impl Default for ClusterParams {
             min_cluster_points: 30,
             n_keypoints: shared_types::N_KEYPOINTS,
             kmeans_seed: 0,
-            kmeans_n_init: 10,
+            kmeans_n_init: 20,
             kmeans_max_iter: 300,
             svd_radius_m: 0.01,
         }
@@ -138,7 +138,12 @@ pub struct RopeClusterer {
     sizes: Vec<u32>,
     order: Vec<(u32, i32)>,
     cluster_pts: Vec<[f64; 3]>,
+    cluster_idx: Vec<u32>,
     cluster_starts: Vec<(i32, u32, u32)>,
+    slot_of: Vec<i32>,
+    cell_acc: Vec<(i32, [f64; 3], f64)>,
+    coreset: Vec<[f64; 3]>,
+    coreset_w: Vec<f64>,
     centers: [[f64; 3]; KEYPOINT_CAPACITY],
     trial: [[f64; 3]; KEYPOINT_CAPACITY],
     times: StageTimes,
@@ -154,7 +159,12 @@ impl RopeClusterer {
             sizes: Vec::with_capacity(capacity),
             order: Vec::with_capacity(capacity),
             cluster_pts: Vec::with_capacity(capacity),
+            cluster_idx: Vec::with_capacity(capacity),
             cluster_starts: Vec::with_capacity(capacity),
+            slot_of: Vec::with_capacity(capacity),
+            cell_acc: Vec::with_capacity(capacity),
+            coreset: Vec::with_capacity(capacity),
+            coreset_w: Vec::with_capacity(capacity),
             centers: [[0.0; 3]; KEYPOINT_CAPACITY],
             trial: [[0.0; 3]; KEYPOINT_CAPACITY],
             times: StageTimes::default(),
@@ -264,36 +274,131 @@ impl RopeClusterer {
             return Err(KeypointError::TooFewPoints(kept_sizes[..kept].iter().sum::<u32>() as usize, p.n_keypoints));
         }
 
-        // Gather each kept cluster's points in canonical grid order.
-        self.cluster_pts.clear();
-        self.cluster_starts.clear();
-        let order = self.dbscan.grid_order(n);
-        for &(_, id) in &self.order {
-            let start = self.cluster_pts.len() as u32;
-            for &i in order {
-                if self.labels[i as usize] == id {
-                    let q = cloud[i as usize];
-                    self.cluster_pts.push([q[0] as f64, q[1] as f64, q[2] as f64]);
+        // Slot (position in `order`) of each kept DBSCAN cluster.
+        self.slot_of.clear();
+        self.slot_of.resize(summary.clusters, -1);
+        for (j, &(_, id)) in self.order.iter().enumerate() {
+            self.slot_of[id as usize] = j as i32;
+        }
+        // One pass over the grid: the points of each kept cluster (contiguous per slot) and a
+        // coreset of per-cell centroids weighted by their point counts. Cells are in canonical
+        // grid order, so seeding from the coreset does not depend on the input order.
+        let mut counts = [0u32; KEYPOINT_CAPACITY + 1];
+        let mut ccounts = [0u32; KEYPOINT_CAPACITY + 1];
+        self.cell_acc.clear();
+        {
+            let grid = self.dbscan.grid_order();
+            for range in self.dbscan.cell_ranges() {
+                let mut acc: [(i32, [f64; 3], f64); 4] = [(-1, [0.0; 3], 0.0); 4];
+                let mut m = 0usize;
+                for j in range {
+                    let i = grid[j] as usize;
+                    let l = self.labels[i];
+                    if l == NOISE {
+                        continue;
+                    }
+                    let slot = self.slot_of[l as usize];
+                    if slot < 0 {
+                        continue;
+                    }
+                    counts[slot as usize] += 1;
+                    let q = cloud[i];
+                    let q = [q[0] as f64, q[1] as f64, q[2] as f64];
+                    let e = match acc[..m].iter().position(|e| e.0 == slot) {
+                        Some(e) => e,
+                        None => {
+                            if m == acc.len() {
+                                // More clusters in one cell than expected: flush and go on.
+                                self.cell_acc.extend_from_slice(&acc[..m]);
+                                m = 0;
+                            }
+                            acc[m] = (slot, [0.0; 3], 0.0);
+                            m += 1;
+                            m - 1
+                        }
+                    };
+                    acc[e].1[0] += q[0];
+                    acc[e].1[1] += q[1];
+                    acc[e].1[2] += q[2];
+                    acc[e].2 += 1.0;
                 }
+                self.cell_acc.extend_from_slice(&acc[..m]);
             }
-            self.cluster_starts.push((id, start, self.cluster_pts.len() as u32 - start));
+        }
+        for e in &self.cell_acc {
+            ccounts[e.0 as usize] += 1;
+        }
+        // Prefix sums → contiguous ranges per slot.
+        let mut start = [0u32; KEYPOINT_CAPACITY + 1];
+        let mut cstart = [0u32; KEYPOINT_CAPACITY + 1];
+        for j in 0..kept {
+            start[j + 1] = start[j] + counts[j];
+            cstart[j + 1] = cstart[j] + ccounts[j];
+        }
+        let total = start[kept] as usize;
+        let ctotal = cstart[kept] as usize;
+        self.cluster_pts.clear();
+        self.cluster_pts.resize(total, [0.0; 3]);
+        self.cluster_idx.clear();
+        self.cluster_idx.resize(total, 0);
+        self.coreset.clear();
+        self.coreset.resize(ctotal, [0.0; 3]);
+        self.coreset_w.clear();
+        self.coreset_w.resize(ctotal, 0.0);
+        let mut fill = start;
+        for &i in self.dbscan.grid_order() {
+            let l = self.labels[i as usize];
+            if l == NOISE {
+                continue;
+            }
+            let slot = self.slot_of[l as usize];
+            if slot < 0 {
+                continue;
+            }
+            let q = cloud[i as usize];
+            let at = fill[slot as usize] as usize;
+            self.cluster_pts[at] = [q[0] as f64, q[1] as f64, q[2] as f64];
+            self.cluster_idx[at] = i;
+            fill[slot as usize] += 1;
+        }
+        let mut cfill = cstart;
+        for e in &self.cell_acc {
+            let at = cfill[e.0 as usize] as usize;
+            self.coreset[at] = [e.1[0] / e.2, e.1[1] / e.2, e.1[2] / e.2];
+            self.coreset_w[at] = e.2;
+            cfill[e.0 as usize] += 1;
+        }
+        self.cluster_starts.clear();
+        for (j, &(_, id)) in self.order.iter().enumerate() {
+            self.cluster_starts.push((id, start[j], counts[j]));
         }
 
+        // K-means per cluster: best of n_init k-means++ runs on the coreset, then Lloyd on the
+        // cluster's points from there (can only lower the inertia).
         let mut iterations = 0;
         let mut kp = 0;
-        for (j, &(id, start, len)) in self.cluster_starts.iter().enumerate() {
-            let pts = &self.cluster_pts[start as usize..(start + len) as usize];
+        for j in 0..kept {
+            let (id, s0, len) = self.cluster_starts[j];
+            let pts = &self.cluster_pts[s0 as usize..(s0 + len) as usize];
+            let cs = &self.coreset[cstart[j] as usize..cstart[j + 1] as usize];
+            let cw = &self.coreset_w[cstart[j] as usize..cstart[j + 1] as usize];
             let k = k_of[j];
             let mut best = f64::INFINITY;
             for init in 0..p.kmeans_n_init.max(1) {
                 let seed = p.kmeans_seed ^ ((j * 1009 + init) as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15);
-                let r = self.kmeans.run(pts, k, seed, p.kmeans_max_iter, &mut self.trial[..k]);
+                let r = if cs.len() >= k {
+                    self.kmeans.run_weighted(cs, cw, k, seed, p.kmeans_max_iter, &mut self.trial[..k])
+                } else {
+                    self.kmeans.run(pts, k, seed, p.kmeans_max_iter, &mut self.trial[..k])
+                };
                 iterations += r.iterations;
                 if r.inertia < best {
                     best = r.inertia;
                     self.centers[..k].copy_from_slice(&self.trial[..k]);
                 }
             }
+            let r = self.kmeans.refine(pts, k, p.kmeans_max_iter, &mut self.centers[..k]);
+            iterations += r.iterations;
             for c in 0..k {
                 out.position[kp] = self.centers[c];
                 out.cluster[kp] = id;
@@ -303,12 +408,25 @@ impl RopeClusterer {
         out.count = kp;
         let t2 = rt_config::clock::monotonic_ns();
 
-        // Grasp axes: nearest point of the keypoint's cluster, its r-neighbourhood, SVD.
-        let r2 = p.svd_radius_m * p.svd_radius_m;
+        // Grasp axes: nearest point of the keypoint's cluster, its r-neighbourhood (same
+        // cluster), SVD — all through the DBSCAN grid.
         for i in 0..out.count {
-            let (_, start, len) = self.cluster_starts.iter().copied().find(|c| c.0 == out.cluster[i]).unwrap_or((0, 0, 0));
-            let pts = &self.cluster_pts[start as usize..(start + len) as usize];
-            let (axis, sing, m) = local_axis(pts, &out.position[i], r2);
+            let id = out.cluster[i];
+            let labels = &self.labels;
+            let q = out.position[i];
+            let pc = match self.dbscan.nearest(&q, |idx| labels[idx as usize] == id, 8) {
+                Some((idx, _)) => {
+                    let c = cloud[idx as usize];
+                    [c[0] as f64, c[1] as f64, c[2] as f64]
+                }
+                None => {
+                    // Farther than 8 cells from its own cluster (cannot happen for a centroid
+                    // of that cluster's points, but never guess): search the cluster itself.
+                    let (_, s0, len) = self.cluster_starts.iter().copied().find(|c| c.0 == id).unwrap_or((0, 0, 0));
+                    nearest_brute(&self.cluster_pts[s0 as usize..(s0 + len) as usize], &q)
+                }
+            };
+            let (axis, sing, m) = self.local_axis_grid(&pc, id, p.svd_radius_m);
             out.axis[i] = axis;
             out.singular[i] = sing;
             out.neighbourhood[i] = m;
@@ -317,6 +435,73 @@ impl RopeClusterer {
         self.times = StageTimes { dbscan_ns: t1 - t0, kmeans_ns: t2 - t1, svd_ns: t3 - t2 };
         Ok(ClusterSummary { dbscan: summary, kept_clusters: kept, kmeans_iterations: iterations })
     }
+}
+
+impl RopeClusterer {
+    /// SVD of the points of cluster `id` within r of `pc` (two passes: mean, then scatter).
+    fn local_axis_grid(&self, pc: &[f64; 3], id: i32, r: f64) -> ([f64; 3], [f64; 3], u32) {
+        let labels = &self.labels;
+        let (mut sum, mut m) = ([0.0f64; 3], 0u32);
+        self.dbscan.for_each_within(pc, r, |idx, p| {
+            if labels[idx as usize] == id {
+                sum[0] += p[0];
+                sum[1] += p[1];
+                sum[2] += p[2];
+                m += 1;
+            }
+        });
+        if m < 2 {
+            return ([1.0, 0.0, 0.0], [0.0; 3], m);
+        }
+        let mean = [sum[0] / m as f64, sum[1] / m as f64, sum[2] / m as f64];
+        let mut c = [[0.0f64; 3]; 3];
+        self.dbscan.for_each_within(pc, r, |idx, p| {
+            if labels[idx as usize] == id {
+                let x = [p[0] - mean[0], p[1] - mean[1], p[2] - mean[2]];
+                for a in 0..3 {
+                    for b in a..3 {
+                        c[a][b] += x[a] * x[b];
+                    }
+                }
+            }
+        });
+        let (axis, sing) = principal_axis(&c);
+        (axis, sing, m)
+    }
+}
+
+fn nearest_brute(pts: &[[f64; 3]], q: &[f64; 3]) -> [f64; 3] {
+    let mut best = (f64::INFINITY, [0.0; 3]);
+    for p in pts {
+        let d = (p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2);
+        if d < best.0 {
+            best = (d, *p);
+        }
+    }
+    best.1
+}
+
+/// v1 and singular values from the upper triangle of XᵀX of a centred neighbourhood.
+fn principal_axis(c: &[[f64; 3]; 3]) -> ([f64; 3], [f64; 3]) {
+    let mat = Matrix3::new(c[0][0], c[0][1], c[0][2], c[0][1], c[1][1], c[1][2], c[0][2], c[1][2], c[2][2]);
+    let eig = SymmetricEigen::new(mat);
+    let mut idx = [0usize, 1, 2];
+    idx.sort_by(|&a, &b| eig.eigenvalues[b].partial_cmp(&eig.eigenvalues[a]).unwrap_or(core::cmp::Ordering::Equal));
+    let v = eig.eigenvectors.column(idx[0]);
+    let mut axis = [v[0], v[1], v[2]];
+    let norm = (axis[0] * axis[0] + axis[1] * axis[1] + axis[2] * axis[2]).sqrt();
+    if norm > 0.0 {
+        axis = [axis[0] / norm, axis[1] / norm, axis[2] / norm];
+    }
+    // Canonical sign: the largest-magnitude component positive.
+    let big = (0..3)
+        .max_by(|&a, &b| axis[a].abs().partial_cmp(&axis[b].abs()).unwrap_or(core::cmp::Ordering::Equal))
+        .unwrap_or(0);
+    if axis[big] < 0.0 {
+        axis = [-axis[0], -axis[1], -axis[2]];
+    }
+    let s = |k: usize| eig.eigenvalues[idx[k]].max(0.0).sqrt();
+    (axis, [s(0), s(1), s(2)])
 }
 
 /// SVD of the neighbourhood (radius √r2) of the point of `pts` nearest to `q`:
@@ -359,23 +544,8 @@ pub fn local_axis(pts: &[[f64; 3]], q: &[f64; 3], r2: f64) -> ([f64; 3], [f64; 3
             }
         }
     }
-    let mat = Matrix3::new(c[0][0], c[0][1], c[0][2], c[0][1], c[1][1], c[1][2], c[0][2], c[1][2], c[2][2]);
-    let eig = SymmetricEigen::new(mat);
-    let mut idx = [0usize, 1, 2];
-    idx.sort_by(|&a, &b| eig.eigenvalues[b].partial_cmp(&eig.eigenvalues[a]).unwrap_or(core::cmp::Ordering::Equal));
-    let v = eig.eigenvectors.column(idx[0]);
-    let mut axis = [v[0], v[1], v[2]];
-    let norm = (axis[0] * axis[0] + axis[1] * axis[1] + axis[2] * axis[2]).sqrt();
-    if norm > 0.0 {
-        axis = [axis[0] / norm, axis[1] / norm, axis[2] / norm];
-    }
-    // Canonical sign: the largest-magnitude component positive.
-    let big = (0..3).max_by(|&a, &b| axis[a].abs().partial_cmp(&axis[b].abs()).unwrap_or(core::cmp::Ordering::Equal)).unwrap_or(0);
-    if axis[big] < 0.0 {
-        axis = [-axis[0], -axis[1], -axis[2]];
-    }
-    let s = |k: usize| eig.eigenvalues[idx[k]].max(0.0).sqrt();
-    (axis, [s(0), s(1), s(2)], m)
+    let (axis, sing) = principal_axis(&c);
+    (axis, sing, m)
 }
 
 #[cfg(test)]

@@ -45,7 +45,8 @@ pub struct KMeans {
     cand_d2: Vec<f64>,
     best_d2: Vec<f64>,
     sums: Vec<[f64; 3]>,
-    counts: Vec<u32>,
+    counts: Vec<f64>,
+    ones: Vec<f64>,
     moved: Vec<f64>,
     half_sep: Vec<f64>,
     new_centers: Vec<[f64; 3]>,
@@ -69,34 +70,37 @@ impl KMeans {
             cand_d2: vec![0.0; capacity],
             best_d2: vec![0.0; capacity],
             sums: vec![[0.0; 3]; max_k],
-            counts: vec![0; max_k],
+            counts: vec![0.0; max_k],
+            ones: vec![1.0; capacity],
             moved: vec![0.0; max_k],
             half_sep: vec![0.0; max_k],
             new_centers: vec![[0.0; 3]; max_k],
         }
     }
 
-    /// Greedy k-means++ seeding into `centers[..k]`.
-    fn seed(&mut self, pts: &[[f64; 3]], k: usize, rng: &mut SplitMix, centers: &mut [[f64; 3]]) {
+    /// Greedy k-means++ seeding into `centers[..k]`; point i counts `w[i]` times.
+    fn seed(&mut self, pts: &[[f64; 3]], w: &[f64], k: usize, rng: &mut SplitMix, centers: &mut [[f64; 3]]) {
         let n = pts.len();
         let trials = 2 + (k as f64).ln().floor() as usize;
-        let first = ((rng.uniform() * n as f64) as usize).min(n - 1);
+        let total_w: f64 = w[..n].iter().sum();
+        let first = sample(&w[..n], total_w, rng.uniform());
         centers[0] = pts[first];
         let mut potential = 0.0;
         for i in 0..n {
             self.closest_d2[i] = d2(&pts[i], &centers[0]);
-            potential += self.closest_d2[i];
+            self.cand_d2[i] = self.closest_d2[i] * w[i];
+            potential += self.cand_d2[i];
         }
         for c in 1..k {
             let mut best_pot = f64::INFINITY;
             let mut best_idx = 0;
             for _ in 0..trials {
-                // Sample a candidate with probability ∝ D²(x).
+                // Sample a candidate with probability ∝ w·D²(x).
                 let target = rng.uniform() * potential;
                 let mut acc = 0.0;
                 let mut idx = n - 1;
-                for (i, &w) in self.closest_d2[..n].iter().enumerate() {
-                    acc += w;
+                for i in 0..n {
+                    acc += self.closest_d2[i] * w[i];
                     if acc > target {
                         idx = i;
                         break;
@@ -107,7 +111,7 @@ impl KMeans {
                 for i in 0..n {
                     let d = d2(&pts[i], &cand).min(self.closest_d2[i]);
                     self.cand_d2[i] = d;
-                    pot += d;
+                    pot += d * w[i];
                 }
                 if pot < best_pot {
                     best_pot = pot;
@@ -121,34 +125,61 @@ impl KMeans {
         }
     }
 
-    /// Clusters `pts` into `k` centres written to `centers[..k]`.
-    pub fn run(
+    /// Clusters `pts` (unit weights) into `k` centres written to `centers[..k]`.
+    pub fn run(&mut self, pts: &[[f64; 3]], k: usize, seed: u64, max_iter: usize, centers: &mut [[f64; 3]]) -> KMeansResult {
+        let n = pts.len();
+        assert!(n <= self.capacity, "k-means sized too small");
+        self.ones[..n].fill(1.0);
+        let w = core::mem::take(&mut self.ones);
+        let r = self.run_weighted(pts, &w[..n], k, seed, max_iter, centers);
+        self.ones = w;
+        r
+    }
+
+    /// k-means++ then Lloyd on weighted points (a coreset: point i stands for `w[i]` points).
+    pub fn run_weighted(
         &mut self,
         pts: &[[f64; 3]],
+        w: &[f64],
         k: usize,
         seed: u64,
         max_iter: usize,
         centers: &mut [[f64; 3]],
     ) -> KMeansResult {
         let n = pts.len();
-        assert!(n <= self.capacity && k <= self.max_k && k <= centers.len(), "k-means sized too small");
+        assert!(n <= self.capacity && k <= self.max_k && k <= centers.len() && w.len() >= n, "k-means sized too small");
         assert!(k >= 1 && n >= k, "need at least k points");
         let mut rng = SplitMix::new(seed);
-        self.seed(pts, k, &mut rng, centers);
+        self.seed(pts, w, k, &mut rng, centers);
+        self.lloyd(pts, w, k, max_iter, centers)
+    }
 
+    /// Lloyd's iterations (Hamerly's bounds) from the given centres on unit-weight points.
+    pub fn refine(&mut self, pts: &[[f64; 3]], k: usize, max_iter: usize, centers: &mut [[f64; 3]]) -> KMeansResult {
+        let n = pts.len();
+        assert!(n <= self.capacity && k <= self.max_k && n >= k, "k-means sized too small");
+        self.ones[..n].fill(1.0);
+        let w = core::mem::take(&mut self.ones);
+        let r = self.lloyd(pts, &w[..n], k, max_iter, centers);
+        self.ones = w;
+        r
+    }
+
+    fn lloyd(&mut self, pts: &[[f64; 3]], w: &[f64], k: usize, max_iter: usize, centers: &mut [[f64; 3]]) -> KMeansResult {
+        let n = pts.len();
+        // scikit-learn's stopping rule: total squared centre shift ≤ 1e-4 × mean per-axis
+        // variance of the data (or no point changes its centre).
+        let tol = TOL * mean_variance(pts, &w[..n]);
         // Initial assignment: nearest and second-nearest centre.
         self.sums[..k].fill([0.0; 3]);
-        self.counts[..k].fill(0);
+        self.counts[..k].fill(0.0);
         for (i, p) in pts.iter().enumerate() {
             let (a, u, l) = nearest_two(p, &centers[..k]);
             self.assign[i] = a as u32;
             self.upper[i] = u;
             self.lower[i] = l;
-            let s = &mut self.sums[a];
-            s[0] += p[0];
-            s[1] += p[1];
-            s[2] += p[2];
-            self.counts[a] += 1;
+            add(&mut self.sums[a], p, w[i]);
+            self.counts[a] += w[i];
         }
 
         let mut iterations = 0;
@@ -158,22 +189,22 @@ impl KMeans {
             // Move centres to their means; an emptied centre takes the worst-served point.
             for j in 0..k {
                 let c = self.counts[j];
-                self.new_centers[j] = if c > 0 {
+                self.new_centers[j] = if c > 0.0 {
                     let s = self.sums[j];
-                    [s[0] / c as f64, s[1] / c as f64, s[2] / c as f64]
+                    [s[0] / c, s[1] / c, s[2] / c]
                 } else {
                     centers[j]
                 };
             }
             for j in 0..k {
-                if self.counts[j] == 0 {
+                if self.counts[j] <= 0.0 {
                     let (far, _) = self.upper[..n]
                         .iter()
                         .enumerate()
                         .fold((0, -1.0), |b, (i, &u)| if u > b.1 { (i, u) } else { b });
                     let p = pts[far];
                     let old = self.assign[far] as usize;
-                    self.move_point(old, j, &p);
+                    self.move_point(old, j, &p, w[far]);
                     self.assign[far] = j as u32;
                     self.new_centers[j] = p;
                     self.upper[far] = 0.0;
@@ -182,8 +213,11 @@ impl KMeans {
             }
             let mut max_move = 0.0f64;
             let (mut arg_max, mut second_move) = (0, 0.0f64);
+            let mut shift2 = 0.0;
             for j in 0..k {
-                let m = d2(&centers[j], &self.new_centers[j]).sqrt();
+                let m2 = d2(&centers[j], &self.new_centers[j]);
+                shift2 += m2;
+                let m = m2.sqrt();
                 self.moved[j] = m;
                 if m > max_move {
                     second_move = max_move;
@@ -193,6 +227,10 @@ impl KMeans {
                     second_move = m;
                 }
                 centers[j] = self.new_centers[j];
+            }
+            if shift2 <= tol {
+                converged = true;
+                break;
             }
             for i in 0..n {
                 let a = self.assign[i] as usize;
@@ -226,7 +264,7 @@ impl KMeans {
                 self.upper[i] = u;
                 self.lower[i] = l;
                 if b != a {
-                    self.move_point(a, b, &p);
+                    self.move_point(a, b, &p, w[i]);
                     self.assign[i] = b as u32;
                     changed += 1;
                 }
@@ -239,35 +277,70 @@ impl KMeans {
         // Final centres are the means of the final assignment.
         let mut inertia = 0.0;
         for j in 0..k {
-            if self.counts[j] > 0 {
+            if self.counts[j] > 0.0 {
                 let s = self.sums[j];
-                let c = self.counts[j] as f64;
+                let c = self.counts[j];
                 centers[j] = [s[0] / c, s[1] / c, s[2] / c];
             }
         }
         for (i, p) in pts.iter().enumerate() {
-            inertia += d2(p, &centers[self.assign[i] as usize]);
+            inertia += w[i] * d2(p, &centers[self.assign[i] as usize]);
         }
         KMeansResult { inertia, iterations, converged }
     }
 
-    fn move_point(&mut self, from: usize, to: usize, p: &[f64; 3]) {
-        let s = &mut self.sums[from];
-        s[0] -= p[0];
-        s[1] -= p[1];
-        s[2] -= p[2];
-        self.counts[from] -= 1;
-        let s = &mut self.sums[to];
-        s[0] += p[0];
-        s[1] += p[1];
-        s[2] += p[2];
-        self.counts[to] += 1;
+    fn move_point(&mut self, from: usize, to: usize, p: &[f64; 3], w: f64) {
+        add(&mut self.sums[from], p, -w);
+        self.counts[from] -= w;
+        add(&mut self.sums[to], p, w);
+        self.counts[to] += w;
     }
 
     /// Centre index of each point after the last run.
     pub fn assignment(&self, n: usize) -> &[u32] {
         &self.assign[..n]
     }
+}
+
+/// Relative tolerance of the centre-shift stopping rule (scikit-learn's default `tol`).
+pub const TOL: f64 = 1e-4;
+
+/// Mean over x, y, z of the weighted variance.
+fn mean_variance(pts: &[[f64; 3]], w: &[f64]) -> f64 {
+    let tw: f64 = w.iter().sum();
+    if tw <= 0.0 {
+        return 0.0;
+    }
+    let mut mean = [0.0; 3];
+    for (p, &wi) in pts.iter().zip(w) {
+        add(&mut mean, p, wi);
+    }
+    let mean = mean.map(|m| m / tw);
+    let mut var = 0.0;
+    for (p, &wi) in pts.iter().zip(w) {
+        var += wi * d2(p, &mean);
+    }
+    var / tw / 3.0
+}
+
+#[inline(always)]
+fn add(s: &mut [f64; 3], p: &[f64; 3], w: f64) {
+    s[0] += w * p[0];
+    s[1] += w * p[1];
+    s[2] += w * p[2];
+}
+
+/// Index drawn with probability ∝ w (u uniform in [0, 1)).
+fn sample(w: &[f64], total: f64, u: f64) -> usize {
+    let target = u * total;
+    let mut acc = 0.0;
+    for (i, &x) in w.iter().enumerate() {
+        acc += x;
+        if acc > target {
+            return i;
+        }
+    }
+    w.len().saturating_sub(1)
 }
 
 /// (index of nearest, distance to nearest, distance to second nearest).
@@ -287,38 +360,45 @@ fn nearest_two(p: &[f64; 3], centers: &[[f64; 3]]) -> (usize, f64, f64) {
     (b1, d1.sqrt(), d2nd.sqrt())
 }
 
-/// Lloyd's algorithm without bounds: the reference the fast path is tested against.
+/// Lloyd's algorithm without bounds, same stopping rule: the reference the fast path is
+/// tested against.
 #[cfg(test)]
 pub(crate) fn plain_lloyd(pts: &[[f64; 3]], centers: &mut [[f64; 3]], max_iter: usize) -> f64 {
     let k = centers.len();
-    let mut assign = vec![usize::MAX; pts.len()];
-    for _ in 0..max_iter {
-        let mut changed = false;
-        for (i, p) in pts.iter().enumerate() {
-            let (a, _, _) = nearest_two(p, centers);
-            if a != assign[i] {
-                assign[i] = a;
-                changed = true;
-            }
-        }
+    let tol = TOL * mean_variance(pts, &vec![1.0; pts.len()]);
+    let nearest = |c: &[[f64; 3]]| pts.iter().map(|p| nearest_two(p, c).0).collect::<Vec<_>>();
+    let means = |a: &[usize], c: &mut [[f64; 3]]| {
         let mut s = vec![[0.0; 3]; k];
-        let mut c = vec![0usize; k];
+        let mut n = vec![0usize; k];
         for (i, p) in pts.iter().enumerate() {
             for d in 0..3 {
-                s[assign[i]][d] += p[d];
+                s[a[i]][d] += p[d];
             }
-            c[assign[i]] += 1;
+            n[a[i]] += 1;
         }
+        let mut shift2 = 0.0;
         for j in 0..k {
-            if c[j] > 0 {
-                centers[j] = [s[j][0] / c[j] as f64, s[j][1] / c[j] as f64, s[j][2] / c[j] as f64];
+            if n[j] > 0 {
+                let m = [s[j][0] / n[j] as f64, s[j][1] / n[j] as f64, s[j][2] / n[j] as f64];
+                shift2 += d2(&m, &c[j]);
+                c[j] = m;
             }
         }
-        if !changed {
+        shift2
+    };
+    let mut a = nearest(centers);
+    for _ in 0..max_iter {
+        if means(&a, centers) <= tol {
             break;
         }
+        let b = nearest(centers);
+        if b == a {
+            break;
+        }
+        a = b;
     }
-    pts.iter().map(|p| d2(p, &centers[nearest_two(p, centers).0])).sum()
+    means(&a, centers);
+    pts.iter().enumerate().map(|(i, p)| d2(p, &centers[a[i]])).sum()
 }
 
 #[cfg(test)]
@@ -346,7 +426,8 @@ mod tests {
             // Re-seed identically, then run the plain reference.
             let mut seeds = vec![[0.0; 3]; k];
             let mut rng = SplitMix::new(42);
-            km.seed(&pts, k, &mut rng, &mut seeds);
+            let ones = vec![1.0; pts.len()];
+            km.seed(&pts, &ones, k, &mut rng, &mut seeds);
             let ref_inertia = plain_lloyd(&pts, &mut seeds, 300);
             assert!((r.inertia - ref_inertia).abs() <= 1e-9 * ref_inertia.max(1e-12), "k {k}: {} vs {ref_inertia}", r.inertia);
         }
