@@ -145,6 +145,9 @@ impl Dbscan {
             return Ok(DbscanSummary { clusters: 0, core: 0, noise: 0 });
         }
         let eps2 = eps * eps;
+        // Cell-level shortcuts only decide clear cases; anything within rounding distance of eps
+        // is tested point by point.
+        let (eps2_lo, eps2_hi) = (eps2 * (1.0 - 1e-9), eps2 * (1.0 + 1e-9));
         // Slightly under eps/√3 so rounding never makes a cell's diagonal exceed eps.
         let side = eps / 3f64.sqrt() * (1.0 - 1e-9);
         let inv = 1.0 / side;
@@ -164,9 +167,10 @@ impl Dbscan {
         }
         let (mut nx, mut ny) = (0i64, 0i64);
         for (i, p) in points.iter().enumerate() {
-            let x = ((p[0] as f64 - lo[0]) * inv).floor() as i32;
-            let y = ((p[1] as f64 - lo[1]) * inv).floor() as i32;
-            let z = ((p[2] as f64 - lo[2]) * inv).floor() as i32;
+            // Non-negative by construction, so truncation is floor.
+            let x = ((p[0] as f64 - lo[0]) * inv) as i32;
+            let y = ((p[1] as f64 - lo[1]) * inv) as i32;
+            let z = ((p[2] as f64 - lo[2]) * inv) as i32;
             self.cx[i] = x;
             self.cy[i] = y;
             self.cz[i] = z;
@@ -259,6 +263,15 @@ impl Dbscan {
                         return false;
                     }
                     let other = this.cells[nc];
+                    // Whole cells out of reach or entirely within reach need no point tests.
+                    let (dmin, dmax) = this.point_box_d2(&p, &other);
+                    if dmin > eps2_hi {
+                        return false;
+                    }
+                    if dmax <= eps2_lo {
+                        count += other.len as usize;
+                        return count >= min_samples;
+                    }
                     for k in other.start..other.start + other.len {
                         if dist2(&p, &this.sorted_xyz[k as usize]) <= eps2 {
                             count += 1;
@@ -336,6 +349,9 @@ impl Dbscan {
                         return false;
                     }
                     let other = this.cells[nc];
+                    if this.point_box_d2(&p, &other).0 > eps2_hi {
+                        return false;
+                    }
                     for k in other.start..other.start + other.len {
                         let k = k as usize;
                         if !this.sorted_core[k] {
@@ -490,9 +506,50 @@ impl Dbscan {
         false
     }
 
+    /// Bounds of a cell's cube in space.
+    #[inline]
+    fn cell_box(&self, c: &Cell) -> ([f64; 3], [f64; 3]) {
+        let ny = self.ny.max(1);
+        let idx = [(c.col as usize / ny) as f64, (c.col as usize % ny) as f64, c.key_z as f64];
+        let lo = [0, 1, 2].map(|k| self.lo[k] + idx[k] * self.side);
+        let hi = [0, 1, 2].map(|k| self.lo[k] + (idx[k] + 1.0) * self.side);
+        (lo, hi)
+    }
+
+    /// (min, max) squared distance from `p` to the cube of cell `c`.
+    #[inline]
+    fn point_box_d2(&self, p: &[f64; 3], c: &Cell) -> (f64, f64) {
+        let (lo, hi) = self.cell_box(c);
+        let (mut dmin, mut dmax) = (0.0, 0.0);
+        for k in 0..3 {
+            let below = lo[k] - p[k];
+            let above = p[k] - hi[k];
+            let out = below.max(above).max(0.0);
+            dmin += out * out;
+            let far = (p[k] - lo[k]).abs().max((hi[k] - p[k]).abs());
+            dmax += far * far;
+        }
+        (dmin, dmax)
+    }
+
     /// Whether some core point of cell `a` is within eps of some core point of cell `b`.
     fn cells_touch(&self, a: usize, b: usize, eps2: f64) -> bool {
         let (ca, cb) = (self.cells[a], self.cells[b]);
+        let ((alo, ahi), (blo, bhi)) = (self.cell_box(&ca), self.cell_box(&cb));
+        let (mut dmin, mut dmax) = (0.0, 0.0);
+        for k in 0..3 {
+            let gap = (blo[k] - ahi[k]).max(alo[k] - bhi[k]).max(0.0);
+            dmin += gap * gap;
+            let far = (bhi[k] - alo[k]).abs().max((ahi[k] - blo[k]).abs());
+            dmax += far * far;
+        }
+        if dmin > eps2 * (1.0 + 1e-9) {
+            return false;
+        }
+        if dmax <= eps2 * (1.0 - 1e-9) {
+            // Every pair is within eps, and both cells hold core points.
+            return true;
+        }
         for i in ca.start as usize..(ca.start + ca.len) as usize {
             if !self.sorted_core[i] {
                 continue;

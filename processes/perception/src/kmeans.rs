@@ -147,7 +147,10 @@ impl KMeans {
         centers: &mut [[f64; 3]],
     ) -> KMeansResult {
         let n = pts.len();
-        assert!(n <= self.capacity && k <= self.max_k && k <= centers.len() && w.len() >= n, "k-means sized too small");
+        assert!(
+            n <= self.capacity && k <= self.max_k && k <= MAX_K && k <= centers.len() && w.len() >= n,
+            "k-means sized too small"
+        );
         assert!(k >= 1 && n >= k, "need at least k points");
         let mut rng = SplitMix::new(seed);
         self.seed(pts, w, k, &mut rng, centers);
@@ -346,19 +349,27 @@ fn sample(w: &[f64], total: f64, u: f64) -> usize {
 /// (index of nearest, distance to nearest, distance to second nearest).
 #[inline]
 fn nearest_two(p: &[f64; 3], centers: &[[f64; 3]]) -> (usize, f64, f64) {
+    // Distances first (a branch-free loop the compiler vectorises), then the two smallest.
+    let k = centers.len().min(MAX_K);
+    let mut d = [f64::INFINITY; MAX_K];
+    for j in 0..k {
+        d[j] = d2(p, &centers[j]);
+    }
     let (mut b1, mut d1, mut d2nd) = (0, f64::INFINITY, f64::INFINITY);
-    for (j, c) in centers.iter().enumerate() {
-        let d = d2(p, c);
-        if d < d1 {
+    for (j, &dj) in d[..k].iter().enumerate() {
+        if dj < d1 {
             d2nd = d1;
-            d1 = d;
+            d1 = dj;
             b1 = j;
-        } else if d < d2nd {
-            d2nd = d;
+        } else if dj < d2nd {
+            d2nd = dj;
         }
     }
     (b1, d1.sqrt(), d2nd.sqrt())
 }
+
+/// Largest k this module handles in one call (the keypoint capacity).
+const MAX_K: usize = 32;
 
 /// Lloyd's algorithm without bounds, same stopping rule: the reference the fast path is
 /// tested against.
