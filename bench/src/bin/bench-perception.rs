@@ -33,6 +33,9 @@ struct Args {
     n_init: usize,
     #[arg(long, default_value = "../shared/data/clouds")]
     clouds: PathBuf,
+    /// Profile aid: run only DBSCAN on this shared cloud (5k, 20k, 60k, native640) and exit.
+    #[arg(long)]
+    only_dbscan: Option<String>,
 }
 
 fn hist() -> Histogram<u64> {
@@ -95,6 +98,19 @@ fn main() -> anyhow::Result<()> {
     let args = Args::parse();
     pin_one_core();
     let params = ClusterParams { kmeans_n_init: args.n_init, ..ClusterParams::default() };
+    if let Some(name) = &args.only_dbscan {
+        let cloud = load(&args.clouds.join(format!("rope_{name}.npy")))?;
+        let mut db = hitch_perception::dbscan::Dbscan::new(cloud.len(), 1 << 22);
+        let (mut l, mut c) = (vec![0; cloud.len()], vec![false; cloud.len()]);
+        let mut h = hist();
+        for _ in 0..args.reps {
+            let t0 = rt_config::clock::monotonic_ns();
+            db.run(&cloud, params.eps_m, params.min_samples, &mut l, &mut c)?;
+            h.saturating_record((rt_config::clock::monotonic_ns() - t0).max(1));
+        }
+        row(name, "ours dbscan", &h);
+        return Ok(());
+    }
     let tmp = tempfile::tempdir()?;
     println!(
         "perception benchmark: one core (CPU 1), eps {} m, min_samples {}, N_k {}, k-means n_init {}",

@@ -34,6 +34,11 @@ pub enum DbscanError {
 #[derive(Debug, Clone, Copy, Default)]
 struct Cell {
     key_z: i32,
+    /// Cell coordinates in x and y (the column).
+    key_x: i32,
+    key_y: i32,
+    /// Lower corner of the cell's cube in space.
+    corner: [f64; 3],
     /// Range in `sorted` (points of this cell).
     start: u32,
     len: u32,
@@ -48,12 +53,12 @@ pub struct Dbscan {
     capacity: usize,
     max_columns: usize,
     // Per point (input order).
-    cell_of: Vec<u32>,
     cx: Vec<i32>,
     cy: Vec<i32>,
     cz: Vec<i32>,
     // Per point (grouped by cell).
     sorted: Vec<u32>,
+    scratch: Vec<u32>,
     sorted_xyz: Vec<[f64; 3]>,
     sorted_core: Vec<bool>,
     // Cells and columns.
@@ -65,6 +70,9 @@ pub struct Dbscan {
     cell_label: Vec<i32>,
     nx: usize,
     ny: usize,
+    /// Per cell, its neighbour cells (±2 in x, y, z; itself first, then nearest cubes first).
+    nbr: Vec<u32>,
+    nbr_start: Vec<u32>,
     lo: [f64; 3],
     inv_side: f64,
     side: f64,
@@ -86,11 +94,11 @@ impl Dbscan {
         Dbscan {
             capacity,
             max_columns,
-            cell_of: vec![0; capacity],
             cx: vec![0; capacity],
             cy: vec![0; capacity],
             cz: vec![0; capacity],
             sorted: vec![0; capacity],
+            scratch: vec![0; capacity],
             sorted_xyz: vec![[0.0; 3]; capacity],
             sorted_core: vec![false; capacity],
             cells: Vec::with_capacity(capacity),
@@ -101,6 +109,8 @@ impl Dbscan {
             cell_label: Vec::with_capacity(capacity),
             nx: 0,
             ny: 0,
+            nbr: Vec::with_capacity(capacity * 8),
+            nbr_start: Vec::with_capacity(capacity + 1),
             lo: [0.0; 3],
             inv_side: 0.0,
             side: 0.0,
@@ -219,7 +229,31 @@ impl Dbscan {
             let (s, l) = (self.col_start[c] as usize, self.col_len[c] as usize);
             let cz = &self.cz;
             // Order inside a cell does not matter to anyone (k-means seeds from per-cell sums).
-            self.sorted[s..s + l].sort_unstable_by_key(|&i| cz[i as usize]);
+            // Columns are short in z: a counting sort when the z range is small.
+            let (mut zmin, mut zmax) = (i32::MAX, i32::MIN);
+            for &i in &self.sorted[s..s + l] {
+                zmin = zmin.min(cz[i as usize]);
+                zmax = zmax.max(cz[i as usize]);
+            }
+            let span = (zmax - zmin) as usize + 1;
+            if l > 1 && span <= 64 {
+                let mut count = [0u32; 65];
+                for &i in &self.sorted[s..s + l] {
+                    count[(cz[i as usize] - zmin) as usize + 1] += 1;
+                }
+                for b in 1..=span {
+                    count[b] += count[b - 1];
+                }
+                self.scratch[..l].copy_from_slice(&self.sorted[s..s + l]);
+                for t in 0..l {
+                    let i = self.scratch[t];
+                    let b = (cz[i as usize] - zmin) as usize;
+                    self.sorted[s + count[b] as usize] = i;
+                    count[b] += 1;
+                }
+            } else {
+                self.sorted[s..s + l].sort_unstable_by_key(|&i| cz[i as usize]);
+            }
             let first_cell = self.cells.len() as u32;
             let mut j = s;
             while j < s + l {
@@ -228,24 +262,55 @@ impl Dbscan {
                 while e < s + l && cz[self.sorted[e] as usize] == z {
                     e += 1;
                 }
-                self.cells.push(Cell { key_z: z, start: j as u32, len: (e - j) as u32, col: c as u32, core_count: 0 });
+                let (kx, ky) = ((c / ny_u) as i32, (c % ny_u) as i32);
+                let corner = [lo[0] + kx as f64 * side, lo[1] + ky as f64 * side, lo[2] + z as f64 * side];
+                self.cells.push(Cell {
+                    key_z: z,
+                    key_x: kx,
+                    key_y: ky,
+                    corner,
+                    start: j as u32,
+                    len: (e - j) as u32,
+                    col: c as u32,
+                    core_count: 0,
+                });
                 j = e;
             }
             // From here on a column's start/len index cells, not points.
             self.col_start[c] = first_cell;
             self.col_len[c] = self.cells.len() as u32 - first_cell;
         }
-        for (cell_idx, cell) in self.cells.iter().enumerate() {
-            for j in cell.start..cell.start + cell.len {
-                let i = self.sorted[j as usize] as usize;
-                self.cell_of[i] = cell_idx as u32;
-                let p = points[i];
-                self.sorted_xyz[j as usize] = [p[0] as f64, p[1] as f64, p[2] as f64];
-            }
+        for j in 0..n {
+            let p = points[self.sorted[j] as usize];
+            self.sorted_xyz[j] = [p[0] as f64, p[1] as f64, p[2] as f64];
         }
 
-        // Core points.
+        // Neighbour lists, once per cell, nearest cubes first so that counting stops early.
         let ncells = self.cells.len();
+        self.nbr.clear();
+        self.nbr_start.clear();
+        for ci in 0..ncells {
+            self.nbr_start.push(self.nbr.len() as u32);
+            let me = self.cells[ci];
+            let mut buckets = [[0u32; 125]; 4];
+            let mut fill = [0usize; 4];
+            self.for_each_neighbor_cell(ci, ny_u, |this, nc| {
+                let o = this.cells[nc];
+                let far = [o.key_x - me.key_x, o.key_y - me.key_y, o.key_z - me.key_z]
+                    .iter()
+                    .filter(|d| d.abs() == 2)
+                    .count();
+                buckets[far][fill[far]] = nc as u32;
+                fill[far] += 1;
+                false
+            });
+            for b in 0..4 {
+                self.nbr.extend_from_slice(&buckets[b][..fill[b]]);
+            }
+        }
+        self.nbr_start.push(self.nbr.len() as u32);
+
+        // Core points.
         for ci in 0..ncells {
             let cell = self.cells[ci];
             let range = cell.start as usize..(cell.start + cell.len) as usize;
@@ -258,7 +323,7 @@ impl Dbscan {
             for j in range {
                 let p = self.sorted_xyz[j];
                 let mut count = cell.len as usize; // own cell: all within eps
-                let done = self.for_each_neighbor_cell(ci, ny_u, |this, nc| {
+                let done = self.for_each_nbr(ci, |this, nc| {
                     if nc == ci {
                         return false;
                     }
@@ -296,7 +361,7 @@ impl Dbscan {
             if self.cells[ci].core_count == 0 {
                 continue;
             }
-            self.for_each_neighbor_cell(ci, ny_u, |this, nc| {
+            self.for_each_nbr(ci, |this, nc| {
                 if nc <= ci || this.cells[nc].core_count == 0 {
                     return false;
                 }
@@ -344,7 +409,7 @@ impl Dbscan {
                 core[i] = false;
                 let p = self.sorted_xyz[j];
                 let mut best = (f64::INFINITY, NOISE);
-                self.for_each_neighbor_cell(ci, ny_u, |this, nc| {
+                self.for_each_nbr(ci, |this, nc| {
                     if this.cells[nc].core_count == 0 {
                         return false;
                     }
@@ -469,13 +534,26 @@ impl Dbscan {
         });
     }
 
+    /// Calls `f(self, neighbour_cell)` over the precomputed neighbour list of `ci` until `f`
+    /// returns true; returns whether it did.
+    #[inline]
+    fn for_each_nbr(&mut self, ci: usize, mut f: impl FnMut(&mut Self, usize) -> bool) -> bool {
+        let (s, e) = (self.nbr_start[ci] as usize, self.nbr_start[ci + 1] as usize);
+        for t in s..e {
+            let nc = self.nbr[t] as usize;
+            if f(self, nc) {
+                return true;
+            }
+        }
+        false
+    }
+
     /// Calls `f(self, neighbour_cell)` for every non-empty cell within ±2 in x, y, z of `ci`
     /// (itself included) until `f` returns true; returns whether it did.
     #[inline]
     fn for_each_neighbor_cell(&mut self, ci: usize, ny: usize, mut f: impl FnMut(&mut Self, usize) -> bool) -> bool {
         let cell = self.cells[ci];
-        let col = cell.col as usize;
-        let (x, y) = ((col / ny) as i64, (col % ny) as i64);
+        let (x, y) = (cell.key_x as i64, cell.key_y as i64);
         let nx_max = self.nx as i64;
         for dx in -2..=2i64 {
             let xx = x + dx;
@@ -509,11 +587,8 @@ impl Dbscan {
     /// Bounds of a cell's cube in space.
     #[inline]
     fn cell_box(&self, c: &Cell) -> ([f64; 3], [f64; 3]) {
-        let ny = self.ny.max(1);
-        let idx = [(c.col as usize / ny) as f64, (c.col as usize % ny) as f64, c.key_z as f64];
-        let lo = [0, 1, 2].map(|k| self.lo[k] + idx[k] * self.side);
-        let hi = [0, 1, 2].map(|k| self.lo[k] + (idx[k] + 1.0) * self.side);
-        (lo, hi)
+        let lo = c.corner;
+        (lo, [lo[0] + self.side, lo[1] + self.side, lo[2] + self.side])
     }
 
     /// (min, max) squared distance from `p` to the cube of cell `c`.
@@ -555,6 +630,10 @@ impl Dbscan {
                 continue;
             }
             let p = &self.sorted_xyz[i];
+            // Points of `a` out of reach of the whole of `b` need no pair tests.
+            if self.point_box_d2(p, &cb).0 > eps2 * (1.0 + 1e-9) {
+                continue;
+            }
             for j in cb.start as usize..(cb.start + cb.len) as usize {
                 if self.sorted_core[j] && dist2(p, &self.sorted_xyz[j]) <= eps2 {
                     return true;
