@@ -14,8 +14,12 @@ test:
 setup:
 	./scripts/setup.sh
 
-## Benchmarks (release build; numbers depend on the machine, see bench/README.md).
+## Benchmarks (release build; numbers depend on the machine, see bench/README.md). Installs the
+## perception peers (scripts/bench-requirements.txt; Open3D needs Debian's libusb-1.0-0).
 bench:
 	./scripts/setup.sh
+	command -v apt-get >/dev/null && (dpkg -s libusb-1.0-0 >/dev/null 2>&1 || apt-get install -y -q libusb-1.0-0) || true
+	.venv/bin/python -m pip install --quiet --disable-pip-version-check -r scripts/bench-requirements.txt
 	cargo build --release --locked -p hitch_bench
 	./target/release/bench-bus-latency
+	./target/release/bench-perception

@@ -138,7 +138,6 @@ pub struct RopeClusterer {
     sizes: Vec<u32>,
     order: Vec<(u32, i32)>,
     cluster_pts: Vec<[f64; 3]>,
-    cluster_idx: Vec<u32>,
     cluster_starts: Vec<(i32, u32, u32)>,
     slot_of: Vec<i32>,
     cell_acc: Vec<(i32, [f64; 3], f64)>,
@@ -159,7 +158,6 @@ impl RopeClusterer {
             sizes: Vec::with_capacity(capacity),
             order: Vec::with_capacity(capacity),
             cluster_pts: Vec::with_capacity(capacity),
-            cluster_idx: Vec::with_capacity(capacity),
             cluster_starts: Vec::with_capacity(capacity),
             slot_of: Vec::with_capacity(capacity),
             cell_acc: Vec::with_capacity(capacity),
@@ -339,8 +337,6 @@ impl RopeClusterer {
         let ctotal = cstart[kept] as usize;
         self.cluster_pts.clear();
         self.cluster_pts.resize(total, [0.0; 3]);
-        self.cluster_idx.clear();
-        self.cluster_idx.resize(total, 0);
         self.coreset.clear();
         self.coreset.resize(ctotal, [0.0; 3]);
         self.coreset_w.clear();
@@ -358,7 +354,6 @@ impl RopeClusterer {
             let q = cloud[i as usize];
             let at = fill[slot as usize] as usize;
             self.cluster_pts[at] = [q[0] as f64, q[1] as f64, q[2] as f64];
-            self.cluster_idx[at] = i;
             fill[slot as usize] += 1;
         }
         let mut cfill = cstart;
@@ -608,6 +603,34 @@ mod tests {
         for (x, y) in key(&a).iter().zip(key(&b).iter()) {
             for d in 0..3 {
                 assert!((x[d] - y[d]).abs() < 1e-9, "{x:?} vs {y:?}");
+            }
+        }
+    }
+
+    #[test]
+    fn shuffled_shared_native_cloud_gives_the_same_keypoint_set() {
+        // A real-looking cloud with flying pixels, colour bleed, table blobs and speckle.
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/clouds/rope_native640.npy");
+        let a = hitch_npy::read::<f32>(&path).unwrap();
+        let cloud: Vec<[f32; 3]> = a.data.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
+        let mut rev = cloud.clone();
+        rev.reverse();
+        let mut rot = cloud.clone();
+        rot.rotate_left(cloud.len() / 3);
+        let p = ClusterParams::default();
+        let mut c = RopeClusterer::new(cloud.len());
+        let mut sets = Vec::new();
+        for input in [&cloud, &rev, &rot] {
+            let mut k = Keypoints::default();
+            c.run(input, &p, &mut k).unwrap();
+            let mut v: Vec<[f64; 3]> = k.position[..k.count].to_vec();
+            v.sort_by(|x, y| x.partial_cmp(y).unwrap());
+            sets.push(v);
+        }
+        for s in &sets[1..] {
+            assert_eq!(s.len(), 20);
+            for (x, y) in sets[0].iter().zip(s) {
+                assert!((0..3).all(|d| (x[d] - y[d]).abs() < 1e-9), "{x:?} vs {y:?}");
             }
         }
     }
