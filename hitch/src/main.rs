@@ -190,8 +190,8 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 n_keypoints,
                 kmeans_seed: seed,
                 kmeans_n_init: n_init,
-                kmeans_max_iter: 300,
                 svd_radius_m: svd_radius,
+                ..Default::default()
             };
             let o = hitch::ClusterOptions {
                 cloud,

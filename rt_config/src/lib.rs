@@ -8,6 +8,7 @@
 
 pub mod clock;
 mod config;
+pub mod rng;
 pub mod rt;
 pub mod timer;
 

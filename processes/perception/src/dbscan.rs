@@ -42,8 +42,6 @@ struct Cell {
     /// Range in `sorted` (points of this cell).
     start: u32,
     len: u32,
-    /// Column index (x, y) of this cell.
-    col: u32,
     /// Number of core points in this cell.
     core_count: u32,
 }
@@ -271,7 +269,6 @@ impl Dbscan {
                     corner,
                     start: j as u32,
                     len: (e - j) as u32,
-                    col: c as u32,
                     core_count: 0,
                 });
                 j = e;

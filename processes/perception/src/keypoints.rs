@@ -27,18 +27,25 @@ pub struct ClusterParams {
     pub svd_radius_m: f64,
 }
 
+impl ClusterParams {
+    pub fn from_config(c: &rt_config::PerceptionConfig) -> ClusterParams {
+        ClusterParams {
+            eps_m: c.dbscan_eps_m,
+            min_samples: c.dbscan_min_samples,
+            min_cluster_points: c.min_cluster_points,
+            n_keypoints: c.n_keypoints,
+            kmeans_seed: c.kmeans_seed,
+            kmeans_n_init: c.kmeans_n_init,
+            kmeans_max_iter: c.kmeans_max_iter,
+            svd_radius_m: c.svd_radius_m,
+        }
+    }
+}
+
+/// The defaults of `[perception]` (one place for them: rt_config).
 impl Default for ClusterParams {
     fn default() -> Self {
-        ClusterParams {
-            eps_m: 0.015,
-            min_samples: 10,
-            min_cluster_points: 30,
-            n_keypoints: shared_types::N_KEYPOINTS,
-            kmeans_seed: 0,
-            kmeans_n_init: 20,
-            kmeans_max_iter: 300,
-            svd_radius_m: 0.01,
-        }
+        ClusterParams::from_config(&rt_config::PerceptionConfig::default())
     }
 }
 
@@ -433,36 +440,44 @@ impl RopeClusterer {
 }
 
 impl RopeClusterer {
-    /// SVD of the points of cluster `id` within r of `pc` (two passes: mean, then scatter).
+    /// SVD of the points of cluster `id` within r of `pc`.
     fn local_axis_grid(&self, pc: &[f64; 3], id: i32, r: f64) -> ([f64; 3], [f64; 3], u32) {
         let labels = &self.labels;
-        let (mut sum, mut m) = ([0.0f64; 3], 0u32);
-        self.dbscan.for_each_within(pc, r, |idx, p| {
-            if labels[idx as usize] == id {
-                sum[0] += p[0];
-                sum[1] += p[1];
-                sum[2] += p[2];
-                m += 1;
-            }
-        });
-        if m < 2 {
-            return ([1.0, 0.0, 0.0], [0.0; 3], m);
-        }
-        let mean = [sum[0] / m as f64, sum[1] / m as f64, sum[2] / m as f64];
-        let mut c = [[0.0f64; 3]; 3];
-        self.dbscan.for_each_within(pc, r, |idx, p| {
-            if labels[idx as usize] == id {
-                let x = [p[0] - mean[0], p[1] - mean[1], p[2] - mean[2]];
-                for a in 0..3 {
-                    for b in a..3 {
-                        c[a][b] += x[a] * x[b];
-                    }
+        neighbourhood_axis(|f: &mut dyn FnMut(&[f64; 3])| {
+            self.dbscan.for_each_within(pc, r, |idx, p| {
+                if labels[idx as usize] == id {
+                    f(p)
                 }
-            }
-        });
-        let (axis, sing) = principal_axis(&c);
-        (axis, sing, m)
+            })
+        })
     }
+}
+
+/// SVD of a neighbourhood that `visit` enumerates (called twice: mean, then scatter of the
+/// centred points, as numpy would compute it): (v1, [σ1, σ2, σ3], size).
+fn neighbourhood_axis(visit: impl Fn(&mut dyn FnMut(&[f64; 3]))) -> ([f64; 3], [f64; 3], u32) {
+    let (mut sum, mut m) = ([0.0f64; 3], 0u32);
+    visit(&mut |p| {
+        sum[0] += p[0];
+        sum[1] += p[1];
+        sum[2] += p[2];
+        m += 1;
+    });
+    if m < 2 {
+        return ([1.0, 0.0, 0.0], [0.0; 3], m);
+    }
+    let mean = [sum[0] / m as f64, sum[1] / m as f64, sum[2] / m as f64];
+    let mut c = [[0.0f64; 3]; 3];
+    visit(&mut |p| {
+        let x = [p[0] - mean[0], p[1] - mean[1], p[2] - mean[2]];
+        for a in 0..3 {
+            for b in a..3 {
+                c[a][b] += x[a] * x[b];
+            }
+        }
+    });
+    let (axis, sing) = principal_axis(&c);
+    (axis, sing, m)
 }
 
 fn nearest_brute(pts: &[[f64; 3]], q: &[f64; 3]) -> [f64; 3] {
@@ -502,45 +517,18 @@ fn principal_axis(c: &[[f64; 3]; 3]) -> ([f64; 3], [f64; 3]) {
 /// SVD of the neighbourhood (radius √r2) of the point of `pts` nearest to `q`:
 /// (v1, [σ1, σ2, σ3], neighbourhood size). Computed as the eigen-decomposition of XᵀX in f64.
 pub fn local_axis(pts: &[[f64; 3]], q: &[f64; 3], r2: f64) -> ([f64; 3], [f64; 3], u32) {
-    let d2 = |a: &[f64; 3], b: &[f64; 3]| (a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2);
-    let mut best = (f64::INFINITY, 0);
-    for (i, p) in pts.iter().enumerate() {
-        let d = d2(p, q);
-        if d < best.0 {
-            best = (d, i);
-        }
-    }
     if pts.is_empty() {
         return ([1.0, 0.0, 0.0], [0.0; 3], 0);
     }
-    let pc = pts[best.1];
-    // Two passes: mean, then the scatter matrix of centred points (numerically as numpy).
-    let (mut sum, mut m) = ([0.0f64; 3], 0u32);
-    for p in pts {
-        if d2(p, &pc) < r2 {
-            sum[0] += p[0];
-            sum[1] += p[1];
-            sum[2] += p[2];
-            m += 1;
-        }
-    }
-    if m < 2 {
-        return ([1.0, 0.0, 0.0], [0.0; 3], m);
-    }
-    let mean = [sum[0] / m as f64, sum[1] / m as f64, sum[2] / m as f64];
-    let mut c = [[0.0f64; 3]; 3];
-    for p in pts {
-        if d2(p, &pc) < r2 {
-            let x = [p[0] - mean[0], p[1] - mean[1], p[2] - mean[2]];
-            for a in 0..3 {
-                for b in a..3 {
-                    c[a][b] += x[a] * x[b];
-                }
+    let pc = nearest_brute(pts, q);
+    let d2 = |a: &[f64; 3], b: &[f64; 3]| (a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2);
+    neighbourhood_axis(|f: &mut dyn FnMut(&[f64; 3])| {
+        for p in pts {
+            if d2(p, &pc) < r2 {
+                f(p)
             }
         }
-    }
-    let (axis, sing) = principal_axis(&c);
-    (axis, sing, m)
+    })
 }
 
 #[cfg(test)]

@@ -64,25 +64,8 @@ pub struct RopeEstimator {
 impl RopeEstimator {
     pub fn new(cfg: &PerceptionConfig) -> RopeEstimator {
         RopeEstimator {
-            seg: SegmentParams {
-                depth_min_m: cfg.depth_min_m,
-                depth_max_m: cfg.depth_max_m,
-                rope_rgb_min: cfg.rope_rgb_min,
-                rope_rgb_max: cfg.rope_rgb_max,
-                table_z_m: cfg.table_z_m,
-                min_height_m: cfg.min_height_m,
-                max_height_m: cfg.max_height_m,
-            },
-            params: ClusterParams {
-                eps_m: cfg.dbscan_eps_m,
-                min_samples: cfg.dbscan_min_samples,
-                min_cluster_points: cfg.min_cluster_points,
-                n_keypoints: cfg.n_keypoints,
-                kmeans_seed: cfg.kmeans_seed,
-                kmeans_n_init: cfg.kmeans_n_init,
-                kmeans_max_iter: cfg.kmeans_max_iter,
-                svd_radius_m: cfg.svd_radius_m,
-            },
+            seg: SegmentParams::from_config(cfg),
+            params: ClusterParams::from_config(cfg),
             rays: RayTable::new(),
             cloud: Vec::with_capacity(cfg.max_points),
             clusterer: RopeClusterer::new(cfg.max_points),

@@ -21,17 +21,24 @@ pub struct SegmentParams {
     pub max_height_m: f64,
 }
 
+impl SegmentParams {
+    pub fn from_config(c: &rt_config::PerceptionConfig) -> SegmentParams {
+        SegmentParams {
+            depth_min_m: c.depth_min_m,
+            depth_max_m: c.depth_max_m,
+            rope_rgb_min: c.rope_rgb_min,
+            rope_rgb_max: c.rope_rgb_max,
+            table_z_m: c.table_z_m,
+            min_height_m: c.min_height_m,
+            max_height_m: c.max_height_m,
+        }
+    }
+}
+
+/// The defaults of `[perception]` (one place for them: rt_config).
 impl Default for SegmentParams {
     fn default() -> Self {
-        SegmentParams {
-            depth_min_m: 0.15,
-            depth_max_m: 1.5,
-            rope_rgb_min: [0, 0, 100],
-            rope_rgb_max: [120, 170, 255],
-            table_z_m: 0.0,
-            min_height_m: 0.002,
-            max_height_m: 0.4,
-        }
+        SegmentParams::from_config(&rt_config::PerceptionConfig::default())
     }
 }
 
