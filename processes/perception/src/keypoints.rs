@@ -14,6 +14,9 @@ use nalgebra::{Matrix3, SymmetricEigen};
 use shared_types::KEYPOINT_CAPACITY;
 use thiserror::Error;
 
+/// Lloyd iterations a k-means++ restart gets on the coreset before the restarts are compared.
+pub const RESTART_ITER: usize = 8;
+
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ClusterParams {
     pub eps_m: f64,
@@ -389,7 +392,9 @@ impl RopeClusterer {
             for init in 0..p.kmeans_n_init.max(1) {
                 let seed = p.kmeans_seed ^ ((j * 1009 + init) as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15);
                 let r = if cs.len() >= k {
-                    self.kmeans.run_weighted(cs, cw, k, seed, p.kmeans_max_iter, &mut self.trial[..k])
+                    // Restarts are ranked after a few iterations; the winner is run to
+                    // convergence below.
+                    self.kmeans.run_weighted(cs, cw, k, seed, RESTART_ITER.min(p.kmeans_max_iter), &mut self.trial[..k])
                 } else {
                     self.kmeans.run(pts, k, seed, p.kmeans_max_iter, &mut self.trial[..k])
                 };
@@ -398,6 +403,10 @@ impl RopeClusterer {
                     best = r.inertia;
                     self.centers[..k].copy_from_slice(&self.trial[..k]);
                 }
+            }
+            if cs.len() >= k {
+                let r = self.kmeans.refine_weighted(cs, cw, k, p.kmeans_max_iter, &mut self.centers[..k]);
+                iterations += r.iterations;
             }
             let r = self.kmeans.refine(pts, k, p.kmeans_max_iter, &mut self.centers[..k]);
             iterations += r.iterations;

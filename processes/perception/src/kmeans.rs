@@ -23,6 +23,7 @@ pub struct KMeans {
     upper: Vec<f64>,
     lower: Vec<f64>,
     closest_d2: Vec<f64>,
+    prefix: Vec<f64>,
     cand_d2: Vec<f64>,
     best_d2: Vec<f64>,
     sums: Vec<[f64; 3]>,
@@ -48,6 +49,7 @@ impl KMeans {
             upper: vec![0.0; capacity],
             lower: vec![0.0; capacity],
             closest_d2: vec![0.0; capacity],
+            prefix: vec![0.0; capacity],
             cand_d2: vec![0.0; capacity],
             best_d2: vec![0.0; capacity],
             sums: vec![[0.0; 3]; max_k],
@@ -66,34 +68,46 @@ impl KMeans {
         let total_w: f64 = w[..n].iter().sum();
         let first = sample(&w[..n], total_w, rng.uniform());
         centers[0] = pts[first];
-        let mut potential = 0.0;
         for i in 0..n {
             self.closest_d2[i] = d2(&pts[i], &centers[0]);
-            self.cand_d2[i] = self.closest_d2[i] * w[i];
-            potential += self.cand_d2[i];
         }
         for c in 1..k {
             let mut best_pot = f64::INFINITY;
             let mut best_idx = 0;
+            // Prefix sums of w·D² once per step; every trial then samples by binary search.
+            let mut acc = 0.0;
+            for i in 0..n {
+                acc += self.closest_d2[i] * w[i];
+                self.prefix[i] = acc;
+            }
+            let potential_now = acc;
             for _ in 0..trials {
                 // Sample a candidate with probability ∝ w·D²(x).
-                let target = rng.uniform() * potential;
-                let mut acc = 0.0;
-                let mut idx = n - 1;
-                for i in 0..n {
-                    acc += self.closest_d2[i] * w[i];
-                    if acc > target {
-                        idx = i;
-                        break;
-                    }
-                }
+                let target = rng.uniform() * potential_now;
+                let idx = self.prefix[..n].partition_point(|&v| v <= target).min(n - 1);
                 let cand = pts[idx];
-                let mut pot = 0.0;
-                for i in 0..n {
-                    let d = d2(&pts[i], &cand).min(self.closest_d2[i]);
-                    self.cand_d2[i] = d;
-                    pot += d * w[i];
+                // Four partial sums break the add dependency chain (the loop is latency-bound).
+                let mut pot = [0.0f64; 4];
+                let chunks = n / 4 * 4;
+                let mut i = 0;
+                while i < chunks {
+                    for l in 0..4 {
+                        let d = d2(&pts[i + l], &cand);
+                        let c = self.closest_d2[i + l];
+                        let m = if d < c { d } else { c };
+                        self.cand_d2[i + l] = m;
+                        pot[l] += m * w[i + l];
+                    }
+                    i += 4;
                 }
+                for t in chunks..n {
+                    let d = d2(&pts[t], &cand);
+                    let c = self.closest_d2[t];
+                    let m = if d < c { d } else { c };
+                    self.cand_d2[t] = m;
+                    pot[t % 4] += m * w[t];
+                }
+                let pot = (pot[0] + pot[1]) + (pot[2] + pot[3]);
                 if pot < best_pot {
                     best_pot = pot;
                     best_idx = idx;
@@ -101,7 +115,6 @@ impl KMeans {
                 }
             }
             centers[c] = pts[best_idx];
-            potential = best_pot;
             self.closest_d2[..n].copy_from_slice(&self.best_d2[..n]);
         }
     }
@@ -147,6 +160,19 @@ impl KMeans {
         let r = self.lloyd(pts, &w[..n], k, max_iter, centers);
         self.ones = w;
         r
+    }
+
+    /// Lloyd's iterations from the given centres on weighted points.
+    pub fn refine_weighted(
+        &mut self,
+        pts: &[[f64; 3]],
+        w: &[f64],
+        k: usize,
+        max_iter: usize,
+        centers: &mut [[f64; 3]],
+    ) -> KMeansResult {
+        assert!(pts.len() <= self.capacity && k <= self.max_k && pts.len() >= k && w.len() >= pts.len());
+        self.lloyd(pts, w, k, max_iter, centers)
     }
 
     fn lloyd(&mut self, pts: &[[f64; 3]], w: &[f64], k: usize, max_iter: usize, centers: &mut [[f64; 3]]) -> KMeansResult {
