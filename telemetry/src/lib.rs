@@ -122,6 +122,111 @@ impl StageHistograms {
     }
 }
 
+impl StageHistograms {
+    /// Same process, run directory and stages, all counts zero.
+    pub fn empty_like(&self) -> Result<StageHistograms, TelemetryError> {
+        let mut stages = Vec::with_capacity(self.stages.len());
+        for (name, _) in &self.stages {
+            stages.push((name.clone(), new_histogram()?));
+        }
+        Ok(StageHistograms {
+            process: self.process.clone(),
+            pid: self.pid,
+            dir: self.dir.clone(),
+            stages,
+            buf: Vec::with_capacity(16 * 1024),
+        })
+    }
+
+    /// Adds every stage of `other` (same stage list) into `self`.
+    pub fn add_from(&mut self, other: &StageHistograms) {
+        for ((_, mine), (_, theirs)) in self.stages.iter_mut().zip(&other.stages) {
+            // Same bounds on both sides: adding never reallocates and cannot fail.
+            let _ = mine.add(theirs);
+        }
+    }
+
+    /// Zeroes every stage (keeps the memory).
+    pub fn reset(&mut self) {
+        for (_, h) in &mut self.stages {
+            h.reset();
+        }
+    }
+}
+
+/// Histograms recorded on a real-time thread and written by a helper thread, so the loop never
+/// touches the file system: the loop records into one set; [`hand_over`](Self::hand_over) swaps
+/// it (a pointer move, no allocation) for a zeroed spare when the writer has one ready; the
+/// writer adds the interval into its cumulative set, writes the files and returns the zeroed set.
+pub struct RtHistograms {
+    active: Box<StageHistograms>,
+    to_writer: crossbeam_channel::Sender<Box<StageHistograms>>,
+    spares: crossbeam_channel::Receiver<Box<StageHistograms>>,
+    writer: Option<std::thread::JoinHandle<Result<(), TelemetryError>>>,
+}
+
+impl std::fmt::Debug for RtHistograms {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("RtHistograms").field("active", &self.active).finish()
+    }
+}
+
+impl RtHistograms {
+    /// Takes a set with its stages registered.
+    pub fn new(set: StageHistograms) -> Result<RtHistograms, TelemetryError> {
+        let mut cumulative = set.empty_like()?;
+        let spare = Box::new(set.empty_like()?);
+        let (to_writer, from_loop) = crossbeam_channel::bounded::<Box<StageHistograms>>(1);
+        let (to_loop, spares) = crossbeam_channel::bounded::<Box<StageHistograms>>(1);
+        let _ = to_loop.send(spare);
+        let writer = std::thread::Builder::new()
+            .name(format!("{}-hist", set.process))
+            .spawn(move || -> Result<(), TelemetryError> {
+                while let Ok(mut interval) = from_loop.recv() {
+                    cumulative.add_from(&interval);
+                    interval.reset();
+                    // Never block on the loop: at most one spare is in flight.
+                    let _ = to_loop.try_send(interval);
+                    cumulative.flush()?;
+                }
+                cumulative.flush()
+            })
+            .map_err(|e| TelemetryError::Create(format!("histogram writer thread: {e}")))?;
+        Ok(RtHistograms { active: Box::new(set), to_writer, spares, writer: Some(writer) })
+    }
+
+    #[inline]
+    pub fn record(&mut self, stage: StageId, ns: u64) {
+        self.active.record(stage, ns);
+    }
+
+    /// Hands the recorded interval to the writer if a spare is ready; never blocks, never
+    /// allocates. Returns whether it handed over.
+    pub fn hand_over(&mut self) -> bool {
+        match self.spares.try_recv() {
+            Ok(spare) => {
+                let full = std::mem::replace(&mut self.active, spare);
+                self.to_writer.try_send(full).is_ok()
+            }
+            Err(_) => false,
+        }
+    }
+
+    /// Hands over what is left, waits for the writer and reports its first error.
+    pub fn finish(mut self) -> Result<(), TelemetryError> {
+        let spare = self.active.empty_like()?;
+        let last = std::mem::replace(&mut self.active, Box::new(spare));
+        let _ = self.to_writer.send(last);
+        let (tx, _) = crossbeam_channel::bounded(0);
+        drop(std::mem::replace(&mut self.to_writer, tx));
+        match self.writer.take().map(|w| w.join()) {
+            Some(Ok(r)) => r,
+            Some(Err(_)) => Err(TelemetryError::Create("histogram writer thread panicked".into())),
+            None => Ok(()),
+        }
+    }
+}
+
 /// Merged histograms of a run, keyed by (process, stage).
 pub type Merged = BTreeMap<(String, String), Histogram<u64>>;
 
@@ -297,6 +402,30 @@ mod tests {
         fs::write(dir.path().join("garbage.hgrm"), b"").unwrap();
         fs::rename(dir.path().join("garbage.hgrm"), dir.path().join("p.1.s.hgrm")).unwrap();
         assert!(matches!(merge_dir(dir.path()), Err(TelemetryError::Read { .. })));
+    }
+
+    #[test]
+    fn rt_histograms_write_from_a_helper_thread_and_keep_every_sample() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut set = StageHistograms::new("servo", Some(dir.path())).unwrap();
+        let st = set.stage("period_error").unwrap();
+        let mut rt = RtHistograms::new(set).unwrap();
+        let mut handed = 0;
+        for i in 1..=5000u64 {
+            rt.record(st, i);
+            if i % 500 == 0 && rt.hand_over() {
+                handed += 1;
+                // Give the writer time to return the spare, as a 1 s flush period would.
+                std::thread::sleep(std::time::Duration::from_millis(20));
+            }
+        }
+        assert!(handed >= 2, "the writer never returned a spare");
+        rt.finish().unwrap();
+        let merged = merge_dir(dir.path()).unwrap();
+        let h = &merged[&("servo".to_string(), "period_error".to_string())];
+        assert_eq!(h.len(), 5000, "handed over {handed} times");
+        // max() reports the top of its 3-significant-digit bucket.
+        assert!(h.equivalent(h.max(), 5000), "{}", h.max());
     }
 
     #[test]

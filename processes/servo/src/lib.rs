@@ -8,10 +8,12 @@
 //! says phase `NoRobot`. RTDE, trajectories and the safety behaviour land with the servo issue.
 //!
 //! Stages: `period_error` (wake-up lateness per cycle), `action_age` (receive − capture of each
-//! action), `cycle` (work per cycle).
+//! action), `cycle` (work per cycle). The loop only records; a helper thread writes the files
+//! (`hitch_telemetry::RtHistograms`), so no file I/O happens on the 2 ms path.
 
 use hitch_bus::{shutdown_requested, Publisher};
 use hitch_runtime::{Context, Every};
+use hitch_telemetry::{RtHistograms, StageHistograms};
 use rt_config::clock::monotonic_ns;
 use rt_config::timer::{PeriodicTimer, TimerError};
 use shared_types::{
@@ -87,6 +89,9 @@ pub fn run(ctx: &mut Context) -> anyhow::Result<()> {
     let st_period = ctx.hist.stage("period_error")?;
     let st_age = ctx.hist.stage("action_age")?;
     let st_cycle = ctx.hist.stage("cycle")?;
+    // The loop records; a helper thread writes the files (no file I/O on the 2 ms path).
+    let set = std::mem::replace(&mut ctx.hist, StageHistograms::new("servo", None)?);
+    let mut hist = RtHistograms::new(set)?;
     let has_robot = cfg.robot_host != "none";
     if has_robot {
         anyhow::bail!("robot_host = {:?}: the RTDE client is not implemented yet; use \"none\"", cfg.robot_host);
@@ -109,12 +114,12 @@ pub fn run(ctx: &mut Context) -> anyhow::Result<()> {
             Err(TimerError::Interrupted) => continue,
             Err(e) => return Err(e.into()),
         };
-        ctx.hist.record(st_period, tick.late_ns);
+        hist.record(st_period, tick.late_ns);
         missed_total += tick.missed;
 
         while let Some(a) = actions.receive()? {
             let now = monotonic_ns();
-            ctx.hist.record(st_age, now.saturating_sub(a.header.t_capture_ns));
+            hist.record(st_age, now.saturating_sub(a.header.t_capture_ns));
             heartbeat.inputs_received += 1;
             heartbeat.last_input_seq = a.header.seq;
             let reason = match validate(&a, last.seq, now, max_age_ns) {
@@ -143,15 +148,16 @@ pub fn run(ctx: &mut Context) -> anyhow::Result<()> {
         }
         heartbeat.errors = missed_total;
         let _ = heartbeat.tick(now);
-        ctx.hist.record(st_cycle, monotonic_ns() - tick.woke_ns);
+        hist.record(st_cycle, monotonic_ns() - tick.woke_ns);
         if flush.due(now) {
-            ctx.hist.flush()?;
+            hist.hand_over();
         }
     }
     last.reason = ExecReason::Shutdown;
     let _ = publish_status(&mut status, ExecPhase::Stopping, &last);
     heartbeat.set(HealthState::Stopping, "termination requested");
     let _ = heartbeat.send_now();
+    hist.finish()?;
     Ok(())
 }
 
