@@ -29,7 +29,7 @@ struct Args {
     #[arg(long)]
     no_peers: bool,
     /// K-means restarts (as perception.kmeans_n_init).
-    #[arg(long, default_value_t = 20)]
+    #[arg(long, default_value_t = 30)]
     n_init: usize,
     #[arg(long, default_value = "../shared/data/clouds")]
     clouds: PathBuf,

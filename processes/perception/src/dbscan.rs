@@ -444,8 +444,8 @@ impl Dbscan {
     }
 
     /// Cells of the last run in grid order, as ranges of [`grid_order`](Self::grid_order).
-    pub fn cell_ranges(&self) -> impl Iterator<Item = core::ops::Range<usize>> + '_ {
-        self.cells.iter().map(|c| c.start as usize..(c.start + c.len) as usize)
+    pub fn cell_ranges(&self) -> impl Iterator<Item = (core::ops::Range<usize>, [i32; 3])> + '_ {
+        self.cells.iter().map(|c| (c.start as usize..(c.start + c.len) as usize, [c.key_x, c.key_y, c.key_z]))
     }
 
     fn cell_coords(&self, q: &[f64; 3]) -> [i64; 3] {

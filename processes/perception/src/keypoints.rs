@@ -14,8 +14,10 @@ use nalgebra::{Matrix3, SymmetricEigen};
 use shared_types::KEYPOINT_CAPACITY;
 use thiserror::Error;
 
-/// Lloyd iterations a k-means++ restart gets on the coreset before the restarts are compared.
+/// Lloyd iterations a k-means++ restart gets on the coarse coreset before restarts are compared.
 pub const RESTART_ITER: usize = 8;
+/// Restarts that go on to full convergence on the fine coreset.
+pub const FINALISTS: usize = 3;
 
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ClusterParams {
@@ -150,9 +152,13 @@ pub struct RopeClusterer {
     cluster_pts: Vec<[f64; 3]>,
     cluster_starts: Vec<(i32, u32, u32)>,
     slot_of: Vec<i32>,
-    cell_acc: Vec<(i32, [f64; 3], f64)>,
+    cell_acc: Vec<(i32, [f64; 3], f64, u64)>,
     coreset: Vec<[f64; 3]>,
     coreset_w: Vec<f64>,
+    coreset_key: Vec<u64>,
+    coarse: Vec<[f64; 3]>,
+    coarse_w: Vec<f64>,
+    scratch_idx: Vec<u32>,
     centers: [[f64; 3]; KEYPOINT_CAPACITY],
     trial: [[f64; 3]; KEYPOINT_CAPACITY],
     times: StageTimes,
@@ -173,6 +179,10 @@ impl RopeClusterer {
             cell_acc: Vec::with_capacity(capacity),
             coreset: Vec::with_capacity(capacity),
             coreset_w: Vec::with_capacity(capacity),
+            coreset_key: Vec::with_capacity(capacity),
+            coarse: Vec::with_capacity(capacity),
+            coarse_w: Vec::with_capacity(capacity),
+            scratch_idx: Vec::with_capacity(capacity),
             centers: [[0.0; 3]; KEYPOINT_CAPACITY],
             trial: [[0.0; 3]; KEYPOINT_CAPACITY],
             times: StageTimes::default(),
@@ -296,8 +306,10 @@ impl RopeClusterer {
         self.cell_acc.clear();
         {
             let grid = self.dbscan.grid_order();
-            for range in self.dbscan.cell_ranges() {
-                let mut acc: [(i32, [f64; 3], f64); 4] = [(-1, [0.0; 3], 0.0); 4];
+            for (range, key) in self.dbscan.cell_ranges() {
+                // Key of the 2×2×2 block of cells this cell belongs to (the coarse coreset).
+                let coarse = ((key[0] as u64 >> 1) << 42) | ((key[1] as u64 >> 1) << 21) | (key[2] as u64 >> 1);
+                let mut acc: [(i32, [f64; 3], f64, u64); 4] = [(-1, [0.0; 3], 0.0, 0); 4];
                 let mut m = 0usize;
                 for j in range {
                     let i = grid[j] as usize;
@@ -320,7 +332,7 @@ impl RopeClusterer {
                                 self.cell_acc.extend_from_slice(&acc[..m]);
                                 m = 0;
                             }
-                            acc[m] = (slot, [0.0; 3], 0.0);
+                            acc[m] = (slot, [0.0; 3], 0.0, coarse);
                             m += 1;
                             m - 1
                         }
@@ -351,6 +363,8 @@ impl RopeClusterer {
         self.coreset.resize(ctotal, [0.0; 3]);
         self.coreset_w.clear();
         self.coreset_w.resize(ctotal, 0.0);
+        self.coreset_key.clear();
+        self.coreset_key.resize(ctotal, 0);
         let mut fill = start;
         for &i in self.dbscan.grid_order() {
             let l = self.labels[i as usize];
@@ -371,6 +385,7 @@ impl RopeClusterer {
             let at = cfill[e.0 as usize] as usize;
             self.coreset[at] = [e.1[0] / e.2, e.1[1] / e.2, e.1[2] / e.2];
             self.coreset_w[at] = e.2;
+            self.coreset_key[at] = e.3;
             cfill[e.0 as usize] += 1;
         }
         self.cluster_starts.clear();
@@ -388,25 +403,65 @@ impl RopeClusterer {
             let cs = &self.coreset[cstart[j] as usize..cstart[j + 1] as usize];
             let cw = &self.coreset_w[cstart[j] as usize..cstart[j + 1] as usize];
             let k = k_of[j];
-            let mut best = f64::INFINITY;
+            // Coarse coreset: the fine one merged over 2×2×2 blocks of cells (weighted means).
+            self.scratch_idx.clear();
+            self.scratch_idx.extend(cstart[j]..cstart[j + 1]);
+            let keys = &self.coreset_key;
+            self.scratch_idx.sort_unstable_by_key(|&i| (keys[i as usize], i));
+            self.coarse.clear();
+            self.coarse_w.clear();
+            let mut t = 0;
+            while t < self.scratch_idx.len() {
+                let key = keys[self.scratch_idx[t] as usize];
+                let (mut sum, mut wsum) = ([0.0f64; 3], 0.0);
+                while t < self.scratch_idx.len() && keys[self.scratch_idx[t] as usize] == key {
+                    let i = self.scratch_idx[t] as usize;
+                    let (c, w) = (self.coreset[i], self.coreset_w[i]);
+                    sum = [sum[0] + w * c[0], sum[1] + w * c[1], sum[2] + w * c[2]];
+                    wsum += w;
+                    t += 1;
+                }
+                self.coarse.push([sum[0] / wsum, sum[1] / wsum, sum[2] / wsum]);
+                self.coarse_w.push(wsum);
+            }
+            let (rs, rw): (&[[f64; 3]], &[f64]) =
+                if self.coarse.len() >= k { (&self.coarse, &self.coarse_w) } else { (cs, cw) };
+            // The FINALISTS best restarts (by coarse inertia) are each run to convergence on the
+            // fine coreset; the best of those is polished on the points.
+            let mut finalists = [(f64::INFINITY, [[0.0f64; 3]; KEYPOINT_CAPACITY]); FINALISTS];
             for init in 0..p.kmeans_n_init.max(1) {
                 let seed = p.kmeans_seed ^ ((j * 1009 + init) as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15);
                 let r = if cs.len() >= k {
-                    // Restarts are ranked after a few iterations; the winner is run to
-                    // convergence below.
-                    self.kmeans.run_weighted(cs, cw, k, seed, RESTART_ITER.min(p.kmeans_max_iter), &mut self.trial[..k])
+                    self.kmeans.run_weighted(rs, rw, k, seed, RESTART_ITER.min(p.kmeans_max_iter), &mut self.trial[..k])
                 } else {
                     self.kmeans.run(pts, k, seed, p.kmeans_max_iter, &mut self.trial[..k])
                 };
                 iterations += r.iterations;
-                if r.inertia < best {
-                    best = r.inertia;
-                    self.centers[..k].copy_from_slice(&self.trial[..k]);
+                // Insert into the sorted finalist list (ties keep the earlier restart).
+                if r.inertia < finalists[FINALISTS - 1].0 {
+                    let mut at = FINALISTS - 1;
+                    while at > 0 && r.inertia < finalists[at - 1].0 {
+                        finalists[at] = finalists[at - 1];
+                        at -= 1;
+                    }
+                    finalists[at].0 = r.inertia;
+                    finalists[at].1[..k].copy_from_slice(&self.trial[..k]);
                 }
             }
-            if cs.len() >= k {
-                let r = self.kmeans.refine_weighted(cs, cw, k, p.kmeans_max_iter, &mut self.centers[..k]);
-                iterations += r.iterations;
+            let mut best = f64::INFINITY;
+            for f in finalists.iter().filter(|f| f.0.is_finite()) {
+                self.trial[..k].copy_from_slice(&f.1[..k]);
+                let inertia = if cs.len() >= k {
+                    let r = self.kmeans.refine_weighted(cs, cw, k, p.kmeans_max_iter, &mut self.trial[..k]);
+                    iterations += r.iterations;
+                    r.inertia
+                } else {
+                    f.0
+                };
+                if inertia < best {
+                    best = inertia;
+                    self.centers[..k].copy_from_slice(&self.trial[..k]);
+                }
             }
             let r = self.kmeans.refine(pts, k, p.kmeans_max_iter, &mut self.centers[..k]);
             iterations += r.iterations;
