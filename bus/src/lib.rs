@@ -460,6 +460,151 @@ impl<T: Message> Subscriber<T> {
 #[cfg(test)]
 mod tests;
 
+/// Publishing side of a slice topic: `[T]` payload (e.g. a point cloud) with a user header `H`
+/// that carries the common message header. The payload grows (power of two) when a longer slice
+/// is sent than the publisher was created for.
+pub struct SlicePublisher<T: ZeroCopySend + Copy + fmt::Debug + 'static, H: Message + Default> {
+    topic: &'static str,
+    publisher: IoxPublisher<ipc::Service, [T], H>,
+    notifier: Notifier<ipc::Service>,
+    seq: u64,
+    source: u32,
+}
+
+/// Subscribing side of a slice topic.
+pub struct SliceSubscriber<T: ZeroCopySend + Copy + fmt::Debug + 'static, H: Message + Default> {
+    topic: &'static str,
+    subscriber: IoxSubscriber<ipc::Service, [T], H>,
+    listener: Listener<ipc::Service>,
+}
+
+impl Bus {
+    fn open_slice_service<T: ZeroCopySend + Copy + fmt::Debug + 'static, H: Message + Default>(
+        &self,
+        topic: &str,
+    ) -> Result<
+        (
+            iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, [T], H>,
+            iceoryx2::service::port_factory::event::PortFactory<ipc::Service>,
+        ),
+        TopicOpenError,
+    > {
+        let name = Self::service_name(topic)?;
+        let expected = unsafe { <T as ZeroCopySend>::type_name() };
+        let mismatch = |found: String| TopicOpenError::TypeMismatch { topic: topic.to_string(), expected, found };
+        if let Ok(Some(d)) = <ipc::Service as iceoryx2::service::Service>::details(
+            &name,
+            &self.config,
+            iceoryx2::service::messaging_pattern::MessagingPattern::PublishSubscribe,
+        ) {
+            let found = d.static_details.publish_subscribe().message_type_details().payload.type_name().to_string();
+            if found != expected {
+                return Err(mismatch(found));
+            }
+        }
+        let pubsub = self
+            .node
+            .service_builder(&name)
+            .publish_subscribe::<[T]>()
+            .user_header::<H>()
+            .enable_safe_overflow(true)
+            .history_size(0)
+            .subscriber_max_buffer_size(H::SUBSCRIBER_BUFFER)
+            .subscriber_max_borrowed_samples(2)
+            .max_publishers(H::MAX_PUBLISHERS)
+            .max_subscribers(MAX_SUBSCRIBERS)
+            .max_nodes(MAX_NODES)
+            .open_or_create()
+            .map_err(|e| TopicOpenError::Service { topic: topic.to_string(), detail: format!("{e:?}") })?;
+        let event = self
+            .node
+            .service_builder(&name)
+            .event()
+            .max_notifiers(H::MAX_PUBLISHERS.max(2))
+            .max_listeners(MAX_SUBSCRIBERS)
+            .max_nodes(MAX_NODES)
+            .open_or_create()
+            .map_err(|e| TopicOpenError::Service { topic: format!("{topic} (event)"), detail: format!("{e:?}") })?;
+        Ok((pubsub, event))
+    }
+
+    /// Publisher of `[T]` slices with header `H` on `topic`, sized for `initial_len` elements.
+    pub fn slice_publisher<T: ZeroCopySend + Copy + fmt::Debug + 'static, H: Message + Default>(
+        &self,
+        topic: &'static str,
+        initial_len: usize,
+    ) -> Result<SlicePublisher<T, H>, TopicOpenError> {
+        let (pubsub, event) = self.open_slice_service::<T, H>(topic)?;
+        let port = |port: &'static str, e: String| TopicOpenError::Port { topic: topic.to_string(), port, detail: e };
+        let publisher = pubsub
+            .publisher_builder()
+            .initial_max_slice_len(initial_len.max(1))
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .max_loaned_samples(2)
+            .create()
+            .map_err(|e| port("publisher", format!("{e:?}")))?;
+        let notifier = event.notifier_builder().create().map_err(|e| port("notifier", format!("{e:?}")))?;
+        Ok(SlicePublisher { topic, publisher, notifier, seq: 0, source: self.source as u32 })
+    }
+
+    pub fn slice_subscriber<T: ZeroCopySend + Copy + fmt::Debug + 'static, H: Message + Default>(
+        &self,
+        topic: &'static str,
+    ) -> Result<SliceSubscriber<T, H>, TopicOpenError> {
+        let (pubsub, event) = self.open_slice_service::<T, H>(topic)?;
+        let port = |port: &'static str, e: String| TopicOpenError::Port { topic: topic.to_string(), port, detail: e };
+        let subscriber = pubsub.subscriber_builder().create().map_err(|e| port("subscriber", format!("{e:?}")))?;
+        let listener = event.listener_builder().create().map_err(|e| port("listener", format!("{e:?}")))?;
+        Ok(SliceSubscriber { topic, subscriber, listener })
+    }
+}
+
+impl<T: ZeroCopySend + Copy + fmt::Debug + 'static, H: Message + Default> SlicePublisher<T, H> {
+    /// Copies `data` into a loaned slice, lets `fill` write the user header, stamps it, sends.
+    /// Allocation-free unless `data` is longer than any slice sent before (then the shared
+    /// segment grows once).
+    pub fn publish(&mut self, data: &[T], fill: impl FnOnce(&mut H)) -> Result<u64, PublishError> {
+        let sample = self
+            .publisher
+            .loan_slice_uninit(data.len())
+            .map_err(|_| PublishError::Loan { topic: self.topic, detail: "cannot loan a slice of that length" })?;
+        let mut sample = sample.write_from_slice(data);
+        let seq = self.seq + 1;
+        {
+            let h = sample.user_header_mut();
+            fill(h);
+            let mh = h.header_mut();
+            mh.seq = seq;
+            mh.source = self.source;
+            mh.schema_version = SCHEMA_VERSION;
+            mh.t_publish_ns = monotonic_ns();
+        }
+        sample.send().map_err(|_| PublishError::Send { topic: self.topic, detail: "send failed" })?;
+        self.seq = seq;
+        let _ = self.notifier.notify();
+        Ok(seq)
+    }
+}
+
+/// A received slice message, borrowed from shared memory until dropped.
+pub type ReceivedSlice<T, H> = Sample<ipc::Service, [T], H>;
+
+impl<T: ZeroCopySend + Copy + fmt::Debug + 'static, H: Message + Default> SliceSubscriber<T, H> {
+    pub fn receive(&self) -> Result<Option<ReceivedSlice<T, H>>, ReceiveError> {
+        self.subscriber
+            .receive()
+            .map_err(|_| ReceiveError::Receive { topic: self.topic, detail: "receive failed" })
+    }
+
+    pub fn wait(&self, timeout: Duration) -> Result<bool, WaitError> {
+        match self.listener.timed_wait(|_| {}, timeout) {
+            Ok(n) => Ok(n > 0),
+            Err(iceoryx2::port::listener::ListenerWaitError::InterruptSignal) => Ok(false),
+            Err(_) => Err(WaitError::Wait { topic: self.topic, detail: "listener wait failed" }),
+        }
+    }
+}
+
 /// Isolated bus settings for tests: a unique prefix and a fresh root directory, so tests (and
 /// test binaries) run in parallel without seeing each other's services.
 pub mod testing {

@@ -166,3 +166,28 @@ fn a_finished_domain_leaves_no_files() {
     assert!(remove_idle_domain(&cfg).unwrap());
     assert_eq!(domain_files(&cfg), Vec::<String>::new());
 }
+
+#[test]
+fn slices_round_trip_with_header_and_grow() {
+    use shared_types::{RopeCloudHeaderV1, RopePointV1};
+    let (_domain, bus) = bus("sl");
+    let sub = bus.slice_subscriber::<RopePointV1, RopeCloudHeaderV1>(services::ROPE_CLOUD).unwrap();
+    let mut p = bus.slice_publisher::<RopePointV1, RopeCloudHeaderV1>(services::ROPE_CLOUD, 4).unwrap();
+    for len in [3usize, 100, 5000] {
+        let pts: Vec<RopePointV1> = (0..len).map(|i| RopePointV1 { p_m: [i as f32, 0.5, 1.0] }).collect();
+        let seq = p
+            .publish(&pts, |h| {
+                h.header.t_capture_ns = 77;
+                h.frame_seq = len as u64;
+                h.point_count = len as u32;
+                h.frame_id = 1;
+            })
+            .unwrap();
+        let s = sub.receive().unwrap().expect("slice sample");
+        assert_eq!(s.payload().len(), len);
+        assert_eq!(s.payload()[len - 1].p_m[0], (len - 1) as f32);
+        let h = s.user_header();
+        assert_eq!((h.header.seq, h.header.t_capture_ns, h.frame_seq, h.point_count), (seq, 77, len as u64, len as u32));
+        assert_eq!(h.header.source_id(), ProcessId::Tool);
+    }
+}

@@ -444,9 +444,6 @@ impl Config {
 
         let pc = &self.perception;
         check_rt("perception.rt", &pc.rt)?;
-        if pc.publish_cloud {
-            return err("perception.publish_cloud", "publishing the rope cloud slice is not implemented yet".into());
-        }
         if !(pc.depth_min_m.is_finite() && pc.depth_min_m >= 0.0 && pc.depth_max_m.is_finite() && pc.depth_max_m > pc.depth_min_m) {
             return err("perception.depth_max_m", "need 0 <= depth_min_m < depth_max_m".into());
         }

@@ -286,6 +286,20 @@ pub struct RopeCloudHeaderV1 {
     pub frame_id: u32,
 }
 
+impl_message!(RopeCloudHeaderV1, "robohitch.RopeCloudHeaderV1", buffer = 4, publishers = 2);
+
+impl RopePointV1 {
+    /// Views xyz triples as rope points without copying (same layout: `#[repr(C)]` over `[f32; 3]`).
+    pub fn from_xyz_slice(xyz: &[[f32; 3]]) -> &[RopePointV1] {
+        const _: () = assert!(
+            core::mem::size_of::<RopePointV1>() == core::mem::size_of::<[f32; 3]>()
+                && core::mem::align_of::<RopePointV1>() == core::mem::align_of::<[f32; 3]>()
+        );
+        // SAFETY: identical size and alignment, every bit pattern valid for both.
+        unsafe { core::slice::from_raw_parts(xyz.as_ptr() as *const RopePointV1, xyz.len()) }
+    }
+}
+
 /// One rope point of the rope-cloud slice.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]

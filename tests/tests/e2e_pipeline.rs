@@ -8,7 +8,7 @@ use hitch_bus::Bus;
 use hitch_tests::{bin, launch, logs, terminate, write_config};
 use shared_types::{
     services, ActionStatus, ActionV1, ExecOutcome, ExecReason, ExecutionStatusV1, HeartbeatV1, KeypointSetV1,
-    KeypointStatus, ProcessId, RgbdFrameV1,
+    KeypointStatus, ProcessId, RgbdFrameV1, RopeCloudHeaderV1, RopePointV1,
 };
 use std::collections::{BTreeMap, BTreeSet};
 use std::process::Command;
@@ -20,7 +20,7 @@ fn recorded_sequence_flows_through_every_process_and_shuts_down_cleanly() {
     let tmp = tempfile::tempdir().unwrap();
     let rec = tmp.path().join("rec");
     hitch_capture::synthetic::write_recording(&rec, 8, 7, 30.0).unwrap();
-    let config = write_config(tmp.path(), &domain.cfg, &rec, 20.0, "");
+    let config = write_config(tmp.path(), &domain.cfg, &rec, 20.0, "\n[perception]\npublish_cloud = true\n");
     let run_dir = tmp.path().join("run");
 
     // The tap subscribes before the set starts, so it sees every message from the first one.
@@ -30,8 +30,11 @@ fn recorded_sequence_flows_through_every_process_and_shuts_down_cleanly() {
     let act_sub = tap.subscriber::<ActionV1>(services::ACTION).unwrap();
     let exec_sub = tap.subscriber::<ExecutionStatusV1>(services::EXEC_STATUS).unwrap();
     let hb_sub = tap.subscriber::<HeartbeatV1>(services::HEARTBEAT).unwrap();
+    let cloud_sub = tap.slice_subscriber::<RopePointV1, RopeCloudHeaderV1>(services::ROPE_CLOUD).unwrap();
 
     let mut up = launch(&config, &run_dir);
+    let mut clouds: BTreeMap<u64, (u64, u32)> = BTreeMap::new(); // frame seq → (t_capture, points)
+    let mut kp_points: BTreeMap<u64, u32> = BTreeMap::new(); // frame seq → rope points
 
     let mut frames: BTreeMap<u64, u64> = BTreeMap::new(); // seq → t_capture
     let mut kps: BTreeMap<u64, (u64, u64)> = BTreeMap::new(); // kp seq → (frame seq, t_capture)
@@ -53,6 +56,7 @@ fn recorded_sequence_flows_through_every_process_and_shuts_down_cleanly() {
             assert_eq!(k.count, 20);
             assert!(k.positions_base_m[..20].iter().all(|p| p[2] > 0.0 && p[2] < 0.03), "keypoints off the table");
             kps.insert(k.header.seq, (k.frame_seq, k.header.t_capture_ns));
+            kp_points.insert(k.frame_seq, k.rope_point_count);
         }
         while let Some(a) = act_sub.receive().unwrap() {
             assert_eq!(a.status_code(), ActionStatus::NoModel, "{:?}", a.detail);
@@ -64,6 +68,12 @@ fn recorded_sequence_flows_through_every_process_and_shuts_down_cleanly() {
                 assert_eq!(ExecReason::from_u32(s.reason), ExecReason::ActionNotValid);
                 answered.insert(s.action_seq, (s.frame_seq, s.header.t_capture_ns));
             }
+        }
+        while let Some(c) = cloud_sub.receive().unwrap() {
+            let h = c.user_header();
+            assert_eq!(h.point_count as usize, c.payload().len());
+            assert!(c.payload().iter().all(|p| p.p_m[2] > 0.0 && p.p_m[2] < 0.05), "cloud points off the table band");
+            clouds.insert(h.frame_seq, (h.header.t_capture_ns, h.point_count));
         }
         while let Some(h) = hb_sub.receive().unwrap() {
             heartbeats.insert(h.header.source_id());
@@ -93,6 +103,14 @@ fn recorded_sequence_flows_through_every_process_and_shuts_down_cleanly() {
         chains += 1;
     }
     assert!(chains >= 12);
+    // The published rope cloud is the one the keypoints came from.
+    assert!(clouds.len() >= 10, "only {} clouds", clouds.len());
+    for (f, (t, n)) in &clouds {
+        assert_eq!(frames[f], *t, "cloud of frame {f}: capture time");
+        if let Some(&kn) = kp_points.get(f) {
+            assert_eq!(kn, *n, "cloud of frame {f}: point count");
+        }
+    }
 
     // `hitch status` sees the running set.
     let status = Command::new(bin("hitch")).args(["status", "--config"]).arg(&config).output().unwrap();
@@ -104,7 +122,7 @@ fn recorded_sequence_flows_through_every_process_and_shuts_down_cleanly() {
     assert!(text.contains("no model") && text.contains("no robot"), "{text}");
 
     // Nothing of the test may hold the domain open: drop the tap, then stop the set.
-    drop((frames_sub, kp_sub, act_sub, exec_sub, hb_sub, tap));
+    drop((frames_sub, kp_sub, act_sub, exec_sub, hb_sub, cloud_sub, tap));
     let (took, exit) = terminate(&mut up, Duration::from_secs(10));
     let exit = exit.expect("hitch up did not stop within 10 s");
     assert!(exit.success(), "hitch up: {exit}\n{}", logs(&run_dir));

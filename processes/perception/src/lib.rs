@@ -6,6 +6,9 @@
 //! the frame's `seq` and capture time: valid, or invalid with the reason (bad frame, no rope,
 //! too few rope points, all noise, over capacity) and no keypoints — never a stale set.
 //!
+//! With `publish_cloud = true` the base-frame rope cloud of every valid frame goes out as a slice
+//! on `robohitch/perception/rope_cloud` (header: frame seq, capture time, point count).
+//!
 //! Only the newest frame is processed when several are waiting (a stale frame is worth less than
 //! a fresh one). Stages recorded: `input_age` (receive − capture), `segment`, `dbscan`, `kmeans`,
 //! `svd`, `total` (compute), `output_age` (publish − capture).
@@ -21,7 +24,10 @@ use keypoints::{grasp_yaw, ClusterParams, KeypointError, Keypoints, RopeClustere
 use rt_config::clock::monotonic_ns;
 use rt_config::PerceptionConfig;
 use segment::{RayTable, SegmentParams};
-use shared_types::{services, HealthState, KeypointSetV1, KeypointStatus, RgbdFrameV1, IMAGE_HEIGHT_PX, IMAGE_WIDTH_PX};
+use shared_types::{
+    services, HealthState, KeypointSetV1, KeypointStatus, RgbdFrameV1, RopeCloudHeaderV1, RopePointV1, IMAGE_HEIGHT_PX,
+    IMAGE_WIDTH_PX,
+};
 use std::time::Duration;
 
 /// Input checks every estimator relies on. Returns the status and a reason for a bad frame.
@@ -169,6 +175,14 @@ pub fn run(ctx: &mut Context) -> anyhow::Result<()> {
     let st_total = ctx.hist.stage("total")?;
     let st_out = ctx.hist.stage("output_age")?;
     let mut estimator = RopeEstimator::new(&ctx.config.perception);
+    // The segmented base-frame cloud of every valid frame, when asked for (tools, recording).
+    let mut cloud_pub = match ctx.config.perception.publish_cloud {
+        true => Some(ctx.bus.slice_publisher::<RopePointV1, RopeCloudHeaderV1>(
+            services::ROPE_CLOUD,
+            ctx.config.perception.max_points,
+        )?),
+        false => None,
+    };
     heartbeat.set(HealthState::Ok, "waiting for frames");
     let wait = Duration::from_millis(ctx.config.run.heartbeat_period_ms);
 
@@ -199,6 +213,18 @@ pub fn run(ctx: &mut Context) -> anyhow::Result<()> {
                     ctx.hist.record(st_total, times.total_ns);
                     ctx.hist.record(st_out, t_out.saturating_sub(frame.header.t_capture_ns));
                     heartbeat.outputs_published += 1;
+                    if let (Some(cp), KeypointStatus::Valid) = (cloud_pub.as_mut(), status) {
+                        let cloud = estimator.cloud();
+                        let sent = cp.publish(RopePointV1::from_xyz_slice(cloud), |h| {
+                            h.header.t_capture_ns = frame.header.t_capture_ns;
+                            h.frame_seq = frame.header.seq;
+                            h.point_count = cloud.len() as u32;
+                            h.frame_id = 1;
+                        });
+                        if sent.is_err() {
+                            heartbeat.errors += 1;
+                        }
+                    }
                 }
                 Err(_) => heartbeat.errors += 1,
             }
