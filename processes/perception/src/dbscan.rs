@@ -71,6 +71,7 @@ pub struct Dbscan {
     /// Per cell, its neighbour cells (±2 in x, y, z; itself first, then nearest cubes first).
     nbr: Vec<u32>,
     nbr_start: Vec<u32>,
+    buckets: Vec<u32>,
     lo: [f64; 3],
     inv_side: f64,
     side: f64,
@@ -109,6 +110,7 @@ impl Dbscan {
             ny: 0,
             nbr: Vec::with_capacity(capacity * 8),
             nbr_start: Vec::with_capacity(capacity + 1),
+            buckets: vec![0; 4 * 125],
             lo: [0.0; 3],
             inv_side: 0.0,
             side: 0.0,
@@ -289,20 +291,22 @@ impl Dbscan {
         for ci in 0..ncells {
             self.nbr_start.push(self.nbr.len() as u32);
             let me = self.cells[ci];
-            let mut buckets = [[0u32; 125]; 4];
             let mut fill = [0usize; 4];
             self.for_each_neighbor_cell(ci, ny_u, |this, nc| {
                 let o = this.cells[nc];
-                let far = [o.key_x - me.key_x, o.key_y - me.key_y, o.key_z - me.key_z]
-                    .iter()
-                    .filter(|d| d.abs() == 2)
-                    .count();
-                buckets[far][fill[far]] = nc as u32;
+                let far = ((o.key_x - me.key_x).abs() == 2) as usize
+                    + ((o.key_y - me.key_y).abs() == 2) as usize
+                    + ((o.key_z - me.key_z).abs() == 2) as usize;
+                this.buckets[far * 125 + fill[far]] = nc as u32;
                 fill[far] += 1;
                 false
             });
             for b in 0..4 {
-                self.nbr.extend_from_slice(&buckets[b][..fill[b]]);
+                let (s0, s1) = (b * 125, b * 125 + fill[b]);
+                for t in s0..s1 {
+                    let v = self.buckets[t];
+                    self.nbr.push(v);
+                }
             }
         }
         self.nbr_start.push(self.nbr.len() as u32);
@@ -358,17 +362,20 @@ impl Dbscan {
             if self.cells[ci].core_count == 0 {
                 continue;
             }
+            // Root of ci's set, refreshed only after a union.
+            let mut ra = find(&mut self.parent, ci as u32);
             self.for_each_nbr(ci, |this, nc| {
                 if nc <= ci || this.cells[nc].core_count == 0 {
                     return false;
                 }
-                let (ra, rb) = (find(&mut this.parent, ci as u32), find(&mut this.parent, nc as u32));
+                let rb = find(&mut this.parent, nc as u32);
                 if ra == rb {
                     return false;
                 }
                 if this.cells_touch(ci, nc, eps2) {
                     let (lo_r, hi_r) = if ra < rb { (ra, rb) } else { (rb, ra) };
                     this.parent[hi_r as usize] = lo_r;
+                    ra = lo_r;
                 }
                 false
             });
