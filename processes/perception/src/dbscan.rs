@@ -51,12 +51,14 @@ pub struct Dbscan {
     capacity: usize,
     max_columns: usize,
     // Per point (input order).
-    cx: Vec<i32>,
-    cy: Vec<i32>,
+    col_of: Vec<u32>,
     cz: Vec<i32>,
     // Per point (grouped by cell).
     sorted: Vec<u32>,
     scratch: Vec<u32>,
+    sorted_z: Vec<i32>,
+    scratch_z: Vec<i32>,
+    scratch_i: Vec<u32>,
     sorted_xyz: Vec<[f64; 3]>,
     sorted_core: Vec<bool>,
     // Cells and columns.
@@ -93,11 +95,13 @@ impl Dbscan {
         Dbscan {
             capacity,
             max_columns,
-            cx: vec![0; capacity],
-            cy: vec![0; capacity],
+            col_of: vec![0; capacity],
             cz: vec![0; capacity],
             sorted: vec![0; capacity],
             scratch: vec![0; capacity],
+            sorted_z: vec![0; capacity],
+            scratch_z: vec![0; capacity],
+            scratch_i: vec![0; capacity],
             sorted_xyz: vec![[0.0; 3]; capacity],
             sorted_core: vec![false; capacity],
             cells: Vec::with_capacity(capacity),
@@ -162,31 +166,22 @@ impl Dbscan {
         let side = eps / 3f64.sqrt() * (1.0 - 1e-9);
         let inv = 1.0 / side;
 
-        // Bounding box and integer cell coordinates.
+        // Bounding box (and the finiteness check every later pass relies on).
         let mut lo = [f64::INFINITY; 3];
+        let mut hi = [f64::NEG_INFINITY; 3];
         for (i, p) in points.iter().enumerate() {
+            let v = [p[0] as f64, p[1] as f64, p[2] as f64];
+            if !(v[0].is_finite() && v[1].is_finite() && v[2].is_finite()) {
+                return Err(DbscanError::NonFinite { index: i });
+            }
             for k in 0..3 {
-                let v = p[k] as f64;
-                if !v.is_finite() {
-                    return Err(DbscanError::NonFinite { index: i });
-                }
-                if v < lo[k] {
-                    lo[k] = v;
-                }
+                lo[k] = lo[k].min(v[k]);
+                hi[k] = hi[k].max(v[k]);
             }
         }
-        let (mut nx, mut ny) = (0i64, 0i64);
-        for (i, p) in points.iter().enumerate() {
-            // Non-negative by construction, so truncation is floor.
-            let x = ((p[0] as f64 - lo[0]) * inv) as i32;
-            let y = ((p[1] as f64 - lo[1]) * inv) as i32;
-            let z = ((p[2] as f64 - lo[2]) * inv) as i32;
-            self.cx[i] = x;
-            self.cy[i] = y;
-            self.cz[i] = z;
-            nx = nx.max(x as i64 + 1);
-            ny = ny.max(y as i64 + 1);
-        }
+        // Cell coordinates are monotonic in the coordinates, so the box's corner has the largest.
+        let nx = ((hi[0] - lo[0]) * inv) as i64 + 1;
+        let ny = ((hi[1] - lo[1]) * inv) as i64 + 1;
         let columns = (nx * ny) as usize;
         if columns > self.max_columns {
             return Err(DbscanError::TooManyColumns { cells: columns, max: self.max_columns });
@@ -198,10 +193,15 @@ impl Dbscan {
         self.inv_side = inv;
         self.side = side;
 
-        // Group points by column (counting sort), then by z within each column.
-        self.col_touched.clear();
-        for i in 0..n {
-            let c = self.cx[i] as usize * ny_u + self.cy[i] as usize;
+        // Cell coordinates (non-negative by construction, so truncation is floor) and column
+        // counts, in one pass.
+        for (i, p) in points.iter().enumerate() {
+            let x = ((p[0] as f64 - lo[0]) * inv) as usize;
+            let y = ((p[1] as f64 - lo[1]) * inv) as usize;
+            let z = ((p[2] as f64 - lo[2]) * inv) as i32;
+            let c = x * ny_u + y;
+            self.col_of[i] = c as u32;
+            self.cz[i] = z;
             if self.col_len[c] == 0 {
                 self.col_touched.push(c as u32);
             }
@@ -217,49 +217,65 @@ impl Dbscan {
             self.col_len[c] = 0; // reused as a fill cursor
         }
         for i in 0..n {
-            let c = self.cx[i] as usize * ny_u + self.cy[i] as usize;
-            let slot = self.col_start[c] + self.col_len[c];
-            self.sorted[slot as usize] = i as u32;
+            let c = self.col_of[i] as usize;
+            let slot = (self.col_start[c] + self.col_len[c]) as usize;
+            self.sorted[slot] = i as u32;
+            self.sorted_z[slot] = self.cz[i];
             self.col_len[c] += 1;
         }
-        // Within each column: sort by z (columns are short), then cut into cells.
+        // Within each column: order by z (counting sort; columns are short in z), cut into cells.
+        // Order inside a cell does not matter to anyone (k-means seeds from per-cell sums).
         self.cells.clear();
         for ci in 0..self.col_touched.len() {
             let c = self.col_touched[ci] as usize;
             let (s, l) = (self.col_start[c] as usize, self.col_len[c] as usize);
-            let cz = &self.cz;
-            // Order inside a cell does not matter to anyone (k-means seeds from per-cell sums).
-            // Columns are short in z: a counting sort when the z range is small.
             let (mut zmin, mut zmax) = (i32::MAX, i32::MIN);
-            for &i in &self.sorted[s..s + l] {
-                zmin = zmin.min(cz[i as usize]);
-                zmax = zmax.max(cz[i as usize]);
+            for &z in &self.sorted_z[s..s + l] {
+                zmin = zmin.min(z);
+                zmax = zmax.max(z);
             }
             let span = (zmax - zmin) as usize + 1;
-            if l > 1 && span <= 64 {
-                let mut count = [0u32; 65];
-                for &i in &self.sorted[s..s + l] {
-                    count[(cz[i as usize] - zmin) as usize + 1] += 1;
+            if l > 1 && span > 1 {
+                if span <= 64 {
+                    let mut count = [0u32; 65];
+                    for &z in &self.sorted_z[s..s + l] {
+                        count[(z - zmin) as usize + 1] += 1;
+                    }
+                    for b in 1..=span {
+                        count[b] += count[b - 1];
+                    }
+                    self.scratch[..l].copy_from_slice(&self.sorted[s..s + l]);
+                    self.scratch_z[..l].copy_from_slice(&self.sorted_z[s..s + l]);
+                    for t in 0..l {
+                        let z = self.scratch_z[t];
+                        let b = (z - zmin) as usize;
+                        let at = s + count[b] as usize;
+                        self.sorted[at] = self.scratch[t];
+                        self.sorted_z[at] = z;
+                        count[b] += 1;
+                    }
+                } else {
+                    // A column spanning many cells in z: sort positions by z (no allocation).
+                    for t in 0..l {
+                        self.scratch[t] = (s + t) as u32;
+                    }
+                    let sz = &self.sorted_z;
+                    self.scratch[..l].sort_unstable_by_key(|&t| sz[t as usize]);
+                    for t in 0..l {
+                        let from = self.scratch[t] as usize;
+                        self.scratch_z[t] = self.sorted_z[from];
+                        self.scratch_i[t] = self.sorted[from];
+                    }
+                    self.sorted[s..s + l].copy_from_slice(&self.scratch_i[..l]);
+                    self.sorted_z[s..s + l].copy_from_slice(&self.scratch_z[..l]);
                 }
-                for b in 1..=span {
-                    count[b] += count[b - 1];
-                }
-                self.scratch[..l].copy_from_slice(&self.sorted[s..s + l]);
-                for t in 0..l {
-                    let i = self.scratch[t];
-                    let b = (cz[i as usize] - zmin) as usize;
-                    self.sorted[s + count[b] as usize] = i;
-                    count[b] += 1;
-                }
-            } else {
-                self.sorted[s..s + l].sort_unstable_by_key(|&i| cz[i as usize]);
             }
             let first_cell = self.cells.len() as u32;
             let mut j = s;
             while j < s + l {
-                let z = cz[self.sorted[j] as usize];
+                let z = self.sorted_z[j];
                 let mut e = j + 1;
-                while e < s + l && cz[self.sorted[e] as usize] == z {
+                while e < s + l && self.sorted_z[e] == z {
                     e += 1;
                 }
                 let (kx, ky) = ((c / ny_u) as i32, (c % ny_u) as i32);
@@ -788,6 +804,18 @@ mod tests {
         // Too fine a grid over too large an extent is refused, not allocated.
         let far = [[0.0f32; 3], [1000.0, 1000.0, 0.0]];
         assert!(matches!(db.run(&far, 0.01, 2, &mut l, &mut c), Err(DbscanError::TooManyColumns { .. })));
+    }
+
+    #[test]
+    fn tall_columns_sort_correctly() {
+        // A vertical line of points: one (x, y) column spanning hundreds of cells in z.
+        let pts: Vec<[f32; 3]> = (0..600).map(|i| [0.0, 0.0, ((i * 7919) % 600) as f32 * 0.002]).collect();
+        let mut db = Dbscan::new(1000, 1 << 16);
+        let (mut l, mut c) = (vec![0; 600], vec![false; 600]);
+        db.run(&pts, 0.005, 3, &mut l, &mut c).unwrap();
+        let (rc, rl) = reference(&pts, 0.005, 3);
+        assert_eq!(c, rc);
+        assert!(same_partition(&l, &rl));
     }
 
     #[test]
