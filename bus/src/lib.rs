@@ -245,7 +245,7 @@ impl Bus {
     }
 
     /// Refuses early, with both names, when the topic exists with another payload type.
-    fn check_existing_type<T: Message>(&self, name: &ServiceName, topic: &str) -> Result<(), TopicOpenError> {
+    fn check_existing_type(&self, name: &ServiceName, topic: &str, expected: &'static str) -> Result<(), TopicOpenError> {
         let details = <ipc::Service as iceoryx2::service::Service>::details(
             name,
             &self.config,
@@ -253,11 +253,28 @@ impl Bus {
         );
         if let Ok(Some(d)) = details {
             let found = d.static_details.publish_subscribe().message_type_details().payload.type_name().to_string();
-            if found != T::TYPE_NAME {
-                return Err(TopicOpenError::TypeMismatch { topic: topic.to_string(), expected: T::TYPE_NAME, found });
+            if found != expected {
+                return Err(TopicOpenError::TypeMismatch { topic: topic.to_string(), expected, found });
             }
         }
         Ok(())
+    }
+
+    /// The event service that wakes a topic's subscribers.
+    fn open_event(
+        &self,
+        name: &ServiceName,
+        topic: &str,
+        max_notifiers: usize,
+    ) -> Result<iceoryx2::service::port_factory::event::PortFactory<ipc::Service>, TopicOpenError> {
+        self.node
+            .service_builder(name)
+            .event()
+            .max_notifiers(max_notifiers.max(2))
+            .max_listeners(MAX_SUBSCRIBERS)
+            .max_nodes(MAX_NODES)
+            .open_or_create()
+            .map_err(|e| TopicOpenError::Service { topic: format!("{topic} (event)"), detail: format!("{e:?}") })
     }
 
     fn open_service<T: Message>(
@@ -266,7 +283,7 @@ impl Bus {
     ) -> Result<(PortFactoryPubSub<T>, iceoryx2::service::port_factory::event::PortFactory<ipc::Service>), TopicOpenError>
     {
         let name = Self::service_name(topic)?;
-        self.check_existing_type::<T>(&name, topic)?;
+        self.check_existing_type(&name, topic, T::TYPE_NAME)?;
         let pubsub = self
             .node
             .service_builder(&name)
@@ -281,20 +298,12 @@ impl Bus {
             .open_or_create()
             .map_err(|e| {
                 // A racing creator with another type shows up here rather than in the pre-check.
-                if let Err(mismatch) = self.check_existing_type::<T>(&name, topic) {
+                if let Err(mismatch) = self.check_existing_type(&name, topic, T::TYPE_NAME) {
                     return mismatch;
                 }
                 TopicOpenError::Service { topic: topic.to_string(), detail: format!("{e:?}") }
             })?;
-        let event = self
-            .node
-            .service_builder(&name)
-            .event()
-            .max_notifiers(T::MAX_PUBLISHERS.max(2))
-            .max_listeners(MAX_SUBSCRIBERS)
-            .max_nodes(MAX_NODES)
-            .open_or_create()
-            .map_err(|e| TopicOpenError::Service { topic: format!("{topic} (event)"), detail: format!("{e:?}") })?;
+        let event = self.open_event(&name, topic, T::MAX_PUBLISHERS)?;
         Ok((pubsub, event))
     }
 
@@ -490,18 +499,8 @@ impl Bus {
         TopicOpenError,
     > {
         let name = Self::service_name(topic)?;
-        let expected = unsafe { <T as ZeroCopySend>::type_name() };
-        let mismatch = |found: String| TopicOpenError::TypeMismatch { topic: topic.to_string(), expected, found };
-        if let Ok(Some(d)) = <ipc::Service as iceoryx2::service::Service>::details(
-            &name,
-            &self.config,
-            iceoryx2::service::messaging_pattern::MessagingPattern::PublishSubscribe,
-        ) {
-            let found = d.static_details.publish_subscribe().message_type_details().payload.type_name().to_string();
-            if found != expected {
-                return Err(mismatch(found));
-            }
-        }
+        // SAFETY: reads the type name the derive generated (no other effect).
+        self.check_existing_type(&name, topic, unsafe { <T as ZeroCopySend>::type_name() })?;
         let pubsub = self
             .node
             .service_builder(&name)
@@ -516,15 +515,7 @@ impl Bus {
             .max_nodes(MAX_NODES)
             .open_or_create()
             .map_err(|e| TopicOpenError::Service { topic: topic.to_string(), detail: format!("{e:?}") })?;
-        let event = self
-            .node
-            .service_builder(&name)
-            .event()
-            .max_notifiers(H::MAX_PUBLISHERS.max(2))
-            .max_listeners(MAX_SUBSCRIBERS)
-            .max_nodes(MAX_NODES)
-            .open_or_create()
-            .map_err(|e| TopicOpenError::Service { topic: format!("{topic} (event)"), detail: format!("{e:?}") })?;
+        let event = self.open_event(&name, topic, H::MAX_PUBLISHERS)?;
         Ok((pubsub, event))
     }
 
