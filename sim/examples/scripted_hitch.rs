@@ -1,5 +1,9 @@
 //! Runs the scripted half hitch on one seed and writes the final centreline (for `hitch check`).
-//! usage: cargo run --release -p hitch_sim --example scripted_hitch -- SEED OUT.npy [end-over|three-quarter]
+//! usage: cargo run --release -p hitch_sim --example scripted_hitch -- SEED OUT.npy [end-over|tuck-skipped|three-quarter]
+//! Then the pull test. Environment: SHOW=1 prints the rope in pole coordinates after each action;
+//! NOPULL=1 skips the pull test; CROSSED=1 uses the crossed initial stratum; HOLE=m, DRESS=m,
+//! FIRST=arc,rho,alpha_deg, PULL_ALPHA_DEG, PULL_DIST override the world's hole height and the
+//! plan's / pull test's parameters (for calibration).
 use hitch_sim::scripted::{ExecParams, Executor, HalfHitchPlan};
 use hitch_sim::world::World;
 use rt_config::SimConfig;
@@ -8,8 +12,23 @@ fn main() {
     let args: Vec<String> = std::env::args().collect();
     let seed: u64 = args.get(1).and_then(|s| s.parse().ok()).unwrap_or(1);
     let cfg = SimConfig { mujoco_plugin_dir: concat!(env!("CARGO_MANIFEST_DIR"), "/../.native/mujoco_plugin").into(), ..SimConfig::default() };
+    let mut cfg = cfg;
+    if std::env::var_os("CROSSED").is_some() {
+        cfg.initial_state = rt_config::InitialStratum::Crossed;
+    }
+    if let Some(h) = std::env::var("HOLE").ok().and_then(|v| v.parse().ok()) {
+        cfg.hole_height_m = h;
+    }
     let mut w = World::new(&cfg, seed, 1.0).expect("world");
     let mut plan = HalfHitchPlan::default();
+    if let Some(d) = std::env::var("FIRST").ok() {
+        let v: Vec<f64> = d.split(',').map(|x| x.parse().unwrap()).collect();
+        plan.standing_m = v[0];
+        plan.first_place = (v[1], v[2].to_radians());
+    }
+    if let Some(d) = std::env::var("DRESS").ok().and_then(|v| v.parse().ok()) {
+        plan.dress_m = d;
+    }
     plan.variant = match args.get(3).map(String::as_str) {
         Some("end-over") => hitch_sim::scripted::TieVariant::EndOver,
         Some("three-quarter") => hitch_sim::scripted::TieVariant::ThreeQuarter,
@@ -41,13 +60,14 @@ fn main() {
         }
         out
     };
-    let (n, held) = plan
+    let out = plan
         .execute_observed(&mut w, &mut ex, &mut |i, w| {
             if std::env::var_os("SHOW").is_some() {
                 eprintln!("after action {i}: grasp {:?} slips {}\n  {}", w.grasp(), w.slips, show(w));
             }
         })
         .expect("execute");
+    let (n, held) = (out.actions, out.all_held);
     let mut cl = Vec::new();
     w.centreline(&mut cl);
     let flat: Vec<f32> = cl.iter().flat_map(|p| p.iter().map(|&v| v as f32)).collect();
@@ -79,4 +99,18 @@ fn main() {
     );
     let report = hitch_checker::check_diagram(&cl, &hitch_checker::Pole { x_m: lay.pole_xy_m[0], y_m: lay.pole_xy_m[1], radius_m: lay.pole_radius_m }, w.rope().diameter_m, &Default::default());
     println!("{report:?}");
+    if std::env::var_os("NOPULL").is_none() {
+        let env = |k: &str, d: f64| std::env::var(k).ok().and_then(|v| v.parse().ok()).unwrap_or(d);
+        let def = hitch_sim::hitch_test::PullTest::default();
+        let p = hitch_sim::hitch_test::PullTest {
+            grasp_alpha_rad: env("PULL_ALPHA_DEG", def.grasp_alpha_rad.to_degrees()).to_radians(),
+            distance_m: env("PULL_DIST", def.distance_m),
+            ..def
+        };
+        let t1 = std::time::Instant::now();
+        let f = plan.frame_with_sense(&w, out.sense);
+        let r = hitch_sim::hitch_test::pull_test(&mut w, &mut ex, &f, &p).expect("pull");
+        eprintln!("pull test {:.1} s wall", t1.elapsed().as_secs_f64());
+        println!("PULL holds {} {:?} seg {:?} pulled {:.3} slipped {} lag {:.4} end_move {:.4} w {:.2}/{:.2}/{:.2} hh {}/{} minseg {:.4}", r.holds, r.reasons, r.grasped_segment, r.pulled_m, r.slipped, r.max_lag_m, r.end_move_m, r.winding_before, r.winding_loaded, r.winding_after, r.half_hitch_loaded, r.half_hitch_after, r.min_segment_distance_m);
+    }
 }

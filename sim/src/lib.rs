@@ -9,6 +9,7 @@
 
 pub mod camera;
 pub mod controller;
+pub mod hitch_test;
 pub mod scripted;
 pub mod world;
 pub mod wrist_camera;

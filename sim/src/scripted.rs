@@ -13,6 +13,8 @@ pub struct PickPlace {
     pub pick_arc_m: f64,
     /// Horizontal way-points of the transport (routes around the pole), then the place point.
     pub via_xy_m: Vec<[f64; 2]>,
+    /// Height of each way-point (the grasped rope centre); empty: all at `transport_z_m`.
+    pub via_z_m: Vec<f64>,
     pub place_xy_m: [f64; 2],
     /// Height of the grasped rope centre while transporting (the rope radius drags it on the
     /// table, which also passes under a suspended strand).
@@ -52,7 +54,7 @@ pub struct Executor {
     pub monitor: Monitor,
 }
 
-fn down(x: f64, y: f64, z: f64, yaw: f64) -> Isometry3<f64> {
+pub fn down(x: f64, y: f64, z: f64, yaw: f64) -> Isometry3<f64> {
     // Tool z pointing down (rotation π about x), then yaw about the world vertical.
     let r = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw) * UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI);
     Isometry3::from_parts(Translation3::new(x, y, z), r)
@@ -67,7 +69,7 @@ impl Executor {
         }
     }
 
-    fn step(&mut self, w: &mut World, closed: bool) -> Result<(), WorldError> {
+    pub fn step(&mut self, w: &mut World, closed: bool) -> Result<(), WorldError> {
         w.step(&self.tcp, closed)?;
         self.monitor.steps += 1;
         if self.monitor.steps % 10 == 0 {
@@ -77,7 +79,7 @@ impl Executor {
     }
 
     /// Straight TCP motion to `goal` (position and yaw interpolated) at the configured speed.
-    fn move_to(&mut self, w: &mut World, goal: &Isometry3<f64>, closed: bool) -> Result<(), WorldError> {
+    pub fn move_to(&mut self, w: &mut World, goal: &Isometry3<f64>, closed: bool) -> Result<(), WorldError> {
         let start = self.tcp;
         let dist = (goal.translation.vector - start.translation.vector).norm();
         let n = ((dist / (self.params.speed_m_s * crate::world::TIMESTEP_S)).ceil() as usize).max(1);
@@ -91,7 +93,7 @@ impl Executor {
         Ok(())
     }
 
-    fn wait(&mut self, w: &mut World, s: f64, closed: bool) -> Result<(), WorldError> {
+    pub fn wait(&mut self, w: &mut World, s: f64, closed: bool) -> Result<(), WorldError> {
         for _ in 0..(s / crate::world::TIMESTEP_S).round() as usize {
             self.step(w, closed)?;
         }
@@ -116,7 +118,8 @@ impl Executor {
         let total = a.via_xy_m.len() + 1;
         for (i, xy) in a.via_xy_m.iter().enumerate() {
             let yaw_i = yaw + a.theta_rad * (i + 1) as f64 / total as f64;
-            self.move_to(w, &down(xy[0], xy[1], a.transport_z_m, yaw_i), true)?;
+            let z = a.via_z_m.get(i).copied().unwrap_or(a.transport_z_m);
+            self.move_to(w, &down(xy[0], xy[1], z, yaw_i), true)?;
         }
         let z_last = match a.exit_z_m {
             Some(z) => {
@@ -124,7 +127,7 @@ impl Executor {
                 self.move_to(w, &down(t.x, t.y, z, yaw), true)?;
                 z
             }
-            None => a.transport_z_m,
+            None => self.tcp.translation.z,
         };
         self.move_to(w, &down(a.place_xy_m[0], a.place_xy_m[1], z_last, yaw + a.theta_rad), true)?;
         let r = w.rope().diameter_m / 2.0;
@@ -212,151 +215,211 @@ pub enum TieVariant {
     HalfHitch,
     /// The end is carried over the standing part instead of under.
     EndOver,
-    /// The turn stops short of the standing part; the end is laid out from there.
+    /// The turn is completed up to the standing part, the end laid beside it, not under.
     TuckSkipped,
     /// Only three quarters of a turn.
     ThreeQuarter,
 }
 
-/// The scripted half hitch (pole frame, α from the exit direction in the wrap sense): lay the
-/// standing part out straight from the hole; lay the rope onto the pole piece by piece (each
-/// piece's point picked at the arc length that reaches its angle, so nothing pulls the standing
-/// part); then carry the rope's *end* in against the pole, under the standing part where it hangs
-/// from the hole, and out past it — with the end, so no tail is dragged back through the tuck.
+/// The rope's vertices in a pole frame: (ρ, α, z) with α unwrapped along the rope (continuous,
+/// starting in (−π, π] at the hole), so α says how far round the pole the rope has gone.
+pub fn polar_centreline(w: &World, f: &PoleFrame) -> Vec<(f64, f64, f64)> {
+    let mut cl = Vec::new();
+    w.centreline(&mut cl);
+    let mut out: Vec<(f64, f64, f64)> = Vec::with_capacity(cl.len());
+    for p in &cl {
+        let (rho, a) = f.polar([p[0], p[1]]);
+        let a = match out.last() {
+            Some(&(_, prev, _)) => prev + (a - prev + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI,
+            None => a,
+        };
+        out.push((rho, a, p[2]));
+    }
+    out
+}
+
+/// The scripted half hitch, a ground-truth expert reading the live rope between actions (pole
+/// frame: α from the exit direction in the wrap sense):
+/// 1. lay the standing part straight out of the hole;
+/// 2. carry the rope's end half way round the pole at `wrap_radius_m` (the rope behind it
+///    follows loosely, it is not pulled taut round the pole);
+/// 3. carry the end on round to `wrap_end_rad`;
+/// 4. tuck: drag the end along the table in against the pole, under the standing part where it
+///    hangs from the hole, and on past it — with the end leading, so no tail is dragged back
+///    through the tuck.
+///
+/// The variants change step 4 (and 3 for the ¾ wrap).
 #[derive(Debug, Clone, Copy)]
 pub struct HalfHitchPlan {
-    /// Length of the standing part laid straight out of the hole, m.
+    /// First action: the rope point at this arc length from the hole ...
     pub standing_m: f64,
-    /// Clearance of the laid turn from the pole surface (centreline radius = R + r + this), m.
+    /// ... is placed here (ρ, m; α, rad): the standing part leaves the hole radially and turns
+    /// back to the pole, with no slack out on the table to take up later.
+    pub first_place: (f64, f64),
+    /// Radius (rope centreline) at which the end is carried round, m.
+    pub wrap_radius_m: f64,
+    /// Where the carry stops (half way, and before the tuck), rad.
+    pub wrap_half_rad: f64,
+    pub wrap_end_rad: f64,
+    /// Clearance of the tucked end from the pole surface (centreline radius = R + r + this), m.
     pub hug_clearance_m: f64,
-    /// Extra rope per laid piece, m.
-    pub slack_m: f64,
-    /// Angles the pieces are laid to, rad.
-    pub pieces_rad: [f64; 3],
-    /// Where the end starts hugging the pole before the tuck, rad.
+    /// Where the end starts hugging the pole for the tuck, rad.
     pub tuck_in_rad: f64,
     /// How far past the standing part the end is carried, rad.
-    pub tuck_overshoot_rad: f64,
-    /// Where the end is laid after the tuck: radius, m.
-    pub end_radius_m: f64,
+    pub tuck_past_rad: f64,
+    /// Height of the carried rope centre above its resting height, m.
     pub lift_m: f64,
+    /// Dressing: the end is finally pulled this far radially out along the table, taking the
+    /// slack out of the turn (the grasp's force limit bounds the pull), m; 0 skips it.
+    pub dress_m: f64,
     pub variant: TieVariant,
-    /// +1 counter-clockwise seen from above.
-    pub sense: f64,
+    /// +1 counter-clockwise seen from above, −1 clockwise; None: the side the free rope lies on.
+    pub sense: Option<f64>,
 }
 
 impl Default for HalfHitchPlan {
     fn default() -> Self {
         HalfHitchPlan {
             standing_m: 0.12,
+            first_place: (0.133, 0.0),
+            wrap_radius_m: 0.09,
+            wrap_half_rad: 180f64.to_radians(),
+            wrap_end_rad: 290f64.to_radians(),
             hug_clearance_m: 0.004,
-            slack_m: 0.04,
-            pieces_rad: [70f64.to_radians(), 170f64.to_radians(), 270f64.to_radians()],
-            tuck_in_rad: 330f64.to_radians(),
-            tuck_overshoot_rad: 20f64.to_radians(),
-            end_radius_m: 0.15,
+            tuck_in_rad: 325f64.to_radians(),
+            tuck_past_rad: 55f64.to_radians(),
             lift_m: 0.015,
+            dress_m: 0.06,
             variant: TieVariant::HalfHitch,
-            sense: 1.0,
+            sense: None,
         }
     }
 }
 
-/// One planned action in pole coordinates.
-#[derive(Debug, Clone)]
-pub struct PlannedAction {
-    pub arc_m: f64,
-    /// (ρ, α) way-points after the route from wherever the point lies.
-    pub via: Vec<(f64, f64)>,
-    pub place: (f64, f64),
-    pub transport_z_m: f64,
-    pub exit_z_m: Option<f64>,
+/// What a scripted tie did.
+#[derive(Debug, Clone, Copy)]
+pub struct TieOutcome {
+    pub actions: usize,
+    /// Every grasp held from pick to place (no slip).
+    pub all_held: bool,
+    pub sense: f64,
 }
 
 impl HalfHitchPlan {
+    /// The pole frame of this tie on `w` (wrap sense resolved).
     pub fn frame(&self, w: &World) -> PoleFrame {
         let lay = w.layout();
-        PoleFrame { centre: lay.pole_xy_m, radius_m: lay.pole_radius_m, exit_rad: lay.exit_angle_rad, sense: self.sense }
-    }
-
-    pub fn actions(&self, w: &World) -> Vec<PlannedAction> {
-        let lay = w.layout();
-        let r = w.rope().diameter_m / 2.0;
-        let big_r = lay.pole_radius_m;
-        let hug = big_r + r + self.hug_clearance_m;
-        let start_r = (big_r - w.rope().segment_m()).max(0.0);
-        let z_lift = r + self.lift_m;
-        let mut v = Vec::new();
-        // Standing part: straight out along the exit.
-        let stand_r = start_r + self.standing_m * 0.97;
-        v.push(PlannedAction { arc_m: self.standing_m, via: vec![], place: (stand_r, 0.0), transport_z_m: z_lift, exit_z_m: None });
-        // Pieces of the turn: arc = standing + the way from its end to the hug + the hug so far.
-        let lead = ((stand_r - hug).powi(2) + (hug * self.pieces_rad[0] * 0.5).powi(2)).sqrt();
-        let mut arc = self.standing_m + lead + hug * self.pieces_rad[0] * 0.5 + self.slack_m;
-        let mut prev = self.pieces_rad[0];
-        let n_pieces = if self.variant == TieVariant::ThreeQuarter { 3 } else { 3 };
-        for (i, &a) in self.pieces_rad.iter().enumerate().take(n_pieces) {
-            if i > 0 {
-                arc += hug * (a - prev) + self.slack_m;
-            }
-            prev = a;
-            v.push(PlannedAction { arc_m: arc, via: vec![], place: (hug, a), transport_z_m: z_lift, exit_z_m: None });
-        }
-        let len = w.rope().length_m;
-        let end_arc = len - 0.01;
-        match self.variant {
-            TieVariant::ThreeQuarter => {
-                // The end laid straight out from where the turn stopped.
-                v.push(PlannedAction { arc_m: end_arc, via: vec![], place: (self.end_radius_m + 0.1, prev + 0.2), transport_z_m: z_lift, exit_z_m: None });
-            }
-            TieVariant::TuckSkipped => {
-                let a_in = self.tuck_in_rad;
-                v.push(PlannedAction {
-                    arc_m: end_arc,
-                    via: vec![(hug + 0.03, a_in - 0.3), (hug, a_in)],
-                    place: (self.end_radius_m, a_in + 0.1),
-                    transport_z_m: r,
-                    exit_z_m: Some(z_lift),
-                });
-            }
-            TieVariant::HalfHitch | TieVariant::EndOver => {
-                let a_in = self.tuck_in_rad;
-                let a_pass = std::f64::consts::TAU + self.tuck_overshoot_rad;
-                let mut via = vec![(hug + 0.03, a_in - 0.3), (hug, a_in)];
-                let n = 6;
-                for k in 1..=n {
-                    via.push((hug, a_in + (a_pass - a_in) * k as f64 / n as f64));
+        let mut f = PoleFrame { centre: lay.pole_xy_m, radius_m: lay.pole_radius_m, exit_rad: lay.exit_angle_rad, sense: 1.0 };
+        f.sense = match self.sense {
+            Some(s) => s.signum(),
+            None => {
+                let pc = polar_centreline(w, &f);
+                let end = pc.last().map(|p| p.1).unwrap_or(0.0);
+                if end >= 0.0 {
+                    1.0
+                } else {
+                    -1.0
                 }
-                let z = if self.variant == TieVariant::EndOver { lay.hole_height_m + 2.0 * r } else { r };
-                v.push(PlannedAction { arc_m: end_arc, via, place: (self.end_radius_m, a_pass + 0.15), transport_z_m: z, exit_z_m: Some(lay.hole_height_m + 2.0 * r) });
             }
-        }
-        v
+        };
+        f
     }
 
-    /// Runs the plan on `w`; returns the number of actions and whether every grasp held.
-    pub fn execute(&self, w: &mut World, ex: &mut Executor) -> Result<(usize, bool), WorldError> {
+    /// The pole frame with a given wrap sense (what [`TieOutcome::sense`] reports).
+    pub fn frame_with_sense(&self, w: &World, sense: f64) -> PoleFrame {
+        let lay = w.layout();
+        PoleFrame { centre: lay.pole_xy_m, radius_m: lay.pole_radius_m, exit_rad: lay.exit_angle_rad, sense }
+    }
+
+    fn carry_end(&self, w: &mut World, ex: &mut Executor, f: &PoleFrame, path: &[(f64, f64, f64)]) -> Result<bool, WorldError> {
+        let pc = polar_centreline(w, f);
+        let &(rho_e, a_e, _) = pc.last().expect("rope");
+        let r = w.rope().diameter_m / 2.0;
+        let min_rho = f.radius_m + r + 0.003;
+        // Arc from the end's own (unwrapped) angle to each way-point in turn, radius interpolated.
+        let mut via = Vec::new();
+        let mut via_z = Vec::new();
+        let (mut rho0, mut a0) = (rho_e, a_e);
+        let mut theta = 0.0;
+        let mut start_z = None;
+        for &(rho1, a1, z1) in path {
+            let n = (((a1 - a0).abs() / 0.1).ceil() as usize).max(1);
+            for i in 1..=n {
+                let t = i as f64 / n as f64;
+                let rho = (rho0 + t * (rho1 - rho0)).max(min_rho);
+                via.push(f.xy(rho, a0 + t * (a1 - a0)));
+                via_z.push(z1);
+            }
+            theta += (a1 - a0) * f.sense;
+            start_z.get_or_insert(z1);
+            (rho0, a0) = (rho1, a1);
+        }
+        let place = via.pop().expect("path");
+        via_z.pop();
+        let end_arc = w.rope().length_m - 0.5 * w.rope().segment_m();
+        ex.run(
+            w,
+            &PickPlace { pick_arc_m: end_arc, via_xy_m: via, via_z_m: via_z, place_xy_m: place, transport_z_m: start_z.unwrap_or(r), theta_rad: theta, exit_z_m: None },
+        )
+    }
+
+    /// Runs the plan on `w`.
+    pub fn execute(&self, w: &mut World, ex: &mut Executor) -> Result<TieOutcome, WorldError> {
         self.execute_observed(w, ex, &mut |_, _| {})
     }
 
     /// [`HalfHitchPlan::execute`], calling `after(i, world)` after each action.
-    pub fn execute_observed(&self, w: &mut World, ex: &mut Executor, after: &mut dyn FnMut(usize, &World)) -> Result<(usize, bool), WorldError> {
+    pub fn execute_observed(&self, w: &mut World, ex: &mut Executor, after: &mut dyn FnMut(usize, &World)) -> Result<TieOutcome, WorldError> {
+        use std::f64::consts::TAU;
         let f = self.frame(w);
-        let plan = self.actions(w);
+        let lay = *w.layout();
+        let r = w.rope().diameter_m / 2.0;
+        let z_lift = r + self.lift_m;
+        let hug = lay.pole_radius_m + r + self.hug_clearance_m;
+        let start_r = (lay.pole_radius_m - w.rope().segment_m()).max(0.0);
+        let mut n = 0;
         let mut all_held = true;
-        for (i, a) in plan.iter().enumerate() {
-            let seg_m = w.rope().segment_m();
-            let k = ((a.arc_m / seg_m).floor() as usize).min(w.rope().segments - 1);
-            let (p0, p1) = w.segment_ends(k);
-            let here = nalgebra::center(&p0, &p1);
-            let first = a.via.first().copied().unwrap_or(a.place);
-            let mut via = f.route([here.x, here.y], f.xy(first.0, first.1), 0.015);
-            via.extend(a.via.iter().map(|&(rho, al)| f.xy(rho, al)));
-            let place = f.xy(a.place.0, a.place.1);
-            let held = ex.run(w, &PickPlace { pick_arc_m: a.arc_m, via_xy_m: via, place_xy_m: place, transport_z_m: a.transport_z_m, theta_rad: 0.0, exit_z_m: a.exit_z_m })?;
-            all_held &= held;
-            after(i, w);
+        // 1. Standing part straight out of the hole.
+        let _ = start_r;
+        let stand = f.xy(self.first_place.0, self.first_place.1);
+        all_held &= ex.run(w, &PickPlace { pick_arc_m: self.standing_m, via_xy_m: vec![], via_z_m: vec![], place_xy_m: stand, transport_z_m: z_lift, theta_rad: 0.0, exit_z_m: None })?;
+        after(n, w);
+        n += 1;
+        // 2–3. Carry the end round.
+        let wr = self.wrap_radius_m;
+        let three_q = self.variant == TieVariant::ThreeQuarter;
+        let a_end = if three_q { 0.75 * TAU - 0.3 } else { self.wrap_end_rad };
+        for a in [self.wrap_half_rad, a_end] {
+            all_held &= self.carry_end(w, ex, &f, &[(wr, a, z_lift)])?;
+            after(n, w);
+            n += 1;
         }
-        Ok((plan.len(), all_held))
+        // 4. The tuck (or its negative control).
+        let a_in = self.tuck_in_rad;
+        let path: Vec<(f64, f64, f64)> = match self.variant {
+            TieVariant::HalfHitch => vec![(hug + 0.01, a_in, r), (hug, TAU, r), (hug, TAU + self.tuck_past_rad, r)],
+            TieVariant::EndOver => {
+                // High enough that the rope trailing the end drapes over the standing part too.
+                let over = lay.hole_height_m + 0.06;
+                vec![(hug + 0.01, a_in, over), (hug, TAU + self.tuck_past_rad, over)]
+            }
+            TieVariant::TuckSkipped => vec![(hug + 0.01, a_in, r), (hug, TAU - 0.25, r)],
+            TieVariant::ThreeQuarter => vec![(hug + 0.01, 0.75 * TAU, r)],
+        };
+        all_held &= self.carry_end(w, ex, &f, &path)?;
+        after(n, w);
+        n += 1;
+        // 5. Dress: pull the end straight out from the pole until the turn is snug.
+        if self.dress_m > 0.0 {
+            let pc = polar_centreline(w, &f);
+            let &(rho_e, a_e, _) = pc.last().expect("rope");
+            let saved = ex.params.speed_m_s;
+            ex.params.speed_m_s = 0.03;
+            let _ = self.carry_end(w, ex, &f, &[(rho_e + self.dress_m, a_e, r)])?;
+            ex.params.speed_m_s = saved;
+            after(n, w);
+            n += 1;
+        }
+        Ok(TieOutcome { actions: n, all_held, sense: f.sense })
     }
 }

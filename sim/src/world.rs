@@ -116,6 +116,9 @@ pub struct World {
     /// Lag of the grasped segment behind the handle at which the rope slips out.
     pub slip_m: f64,
     pub slips: u64,
+    /// Lag of the grasped segment behind the handle at the last step (0 when not holding), m:
+    /// the soft weld's force grows with it, so it is the grasp's tension gauge.
+    pub grasp_lag_m: f64,
     pub stratum: InitialStratum,
 }
 
@@ -176,6 +179,7 @@ impl World {
             grasp_reach_m: 0.02,
             slip_m: 0.012,
             slips: 0,
+            grasp_lag_m: 0.0,
             stratum,
         };
         w.data.forward();
@@ -208,12 +212,14 @@ impl World {
             self.release();
         }
         self.closed = closed;
+        self.grasp_lag_m = 0.0;
         if let GraspState::Holding { segment } = self.grasp {
             let h = tcp * self.handle_from_tcp;
             self.set_handle(&h);
             // Force limit: the soft weld's force grows with the lag; past `slip_m` it lets go.
             let p = self.data.xpos()[self.rope_bodies[segment]];
             let lag = (Vector3::new(p[0], p[1], p[2]) - h.translation.vector).norm();
+            self.grasp_lag_m = lag;
             if lag > self.slip_m {
                 self.release();
                 self.grasp = GraspState::ClosedEmpty;

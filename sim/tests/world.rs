@@ -93,6 +93,7 @@ fn a_scripted_pick_place_sequence_is_deterministic_for_a_seed() {
             let a = PickPlace {
                 pick_arc_m: (k as f64 + 0.5) * seg,
                 via_xy_m: vec![],
+                via_z_m: vec![],
                 place_xy_m: [c.x + dx, c.y + 0.03],
                 transport_z_m: 0.02,
                 theta_rad: 0.3,

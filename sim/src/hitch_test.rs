@@ -1,0 +1,186 @@
+//! "Formed" and "holds" for a tie on the [`World`] (`../shared/docs/hitch.md`): the checker's
+//! diagram test on the ground-truth centreline, and a pull test.
+//!
+//! **Pull test.** The load a half hitch here has to take is on its turn: the rope is anchored in
+//! the hole, so pulling the turn away from the pole either tightens the turn onto the pole with
+//! the end held in the nip (holds), or slides the rope round the pole and drags the end out
+//! (does not hold). The test grasps the turn on the far side of the pole (the rope point half a
+//! turn round from the exit), pulls it radially away at `speed_m_s` for `distance_m` — the
+//! grasp's force limit (the weld slips at 12 mm lag) bounds the force — holds it `hold_s`,
+//! releases and lets the rope settle. It passes when, under load and after release, the diagram
+//! is still a half hitch, the winding changed less than `max_winding_change` turns, the working
+//! end moved at most `max_end_move_m` relative to the pole, and the rope went taut (the grasp
+//! lagged its handle by `min_taut_lag_m` or slipped) rather than sliding freely.
+
+use crate::scripted::{down, polar_centreline, Executor, PoleFrame};
+use crate::world::{GraspState, World, WorldError};
+use hitch_checker::{check_diagram, CheckParams, DiagramReport, Pole};
+
+/// The checker's diagram test on the world's current ground-truth centreline.
+pub fn diagram(w: &World) -> DiagramReport {
+    let mut cl = Vec::new();
+    w.centreline(&mut cl);
+    let lay = w.layout();
+    let pole = Pole { x_m: lay.pole_xy_m[0], y_m: lay.pole_xy_m[1], radius_m: lay.pole_radius_m };
+    check_diagram(&cl, &pole, w.rope().diameter_m, &CheckParams::default()).expect("a world centreline is a valid checker input")
+}
+
+#[derive(Debug, Clone, Copy)]
+pub struct PullTest {
+    /// Where round the turn the rope is grasped, rad from the exit in the wrap sense.
+    pub grasp_alpha_rad: f64,
+    pub distance_m: f64,
+    pub speed_m_s: f64,
+    pub hold_s: f64,
+    pub settle_s: f64,
+    pub max_end_move_m: f64,
+    pub max_winding_change: f64,
+    pub min_taut_lag_m: f64,
+}
+
+impl Default for PullTest {
+    fn default() -> Self {
+        PullTest {
+            grasp_alpha_rad: std::f64::consts::PI,
+            distance_m: 0.06,
+            speed_m_s: 0.02,
+            hold_s: 2.0,
+            settle_s: 1.0,
+            max_end_move_m: 0.02,
+            max_winding_change: 0.25,
+            min_taut_lag_m: 0.003,
+        }
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct PullReport {
+    pub holds: bool,
+    /// Why not, when it does not hold.
+    pub reasons: Vec<String>,
+    pub grasped_segment: Option<usize>,
+    /// How far the hand pulled before the end of the pull or the grasp slipping, m.
+    pub pulled_m: f64,
+    pub slipped: bool,
+    pub max_lag_m: f64,
+    /// Largest working-end displacement relative to the pole (under load or after), m.
+    pub end_move_m: f64,
+    pub winding_before: f64,
+    pub winding_loaded: f64,
+    pub winding_after: f64,
+    pub half_hitch_loaded: bool,
+    pub half_hitch_after: bool,
+    pub min_segment_distance_m: f64,
+}
+
+fn end_xy(w: &World) -> [f64; 2] {
+    let (_, b) = w.segment_ends(w.rope().segments - 1);
+    let c = w.layout().pole_xy_m;
+    [b.x - c[0], b.y - c[1]]
+}
+
+/// Runs the pull test on `w` (after a tie, gripper open) with the tie's pole frame `f`.
+pub fn pull_test(w: &mut World, ex: &mut Executor, f: &PoleFrame, p: &PullTest) -> Result<PullReport, WorldError> {
+    let before = diagram(w);
+    let end0 = end_xy(w);
+    let d = w.rope().diameter_m;
+    let pc = polar_centreline(w, f);
+    // The grasp: the rope's vertex nearest the wanted angle round the turn (unwrapped, so the
+    // standing part near α = 0 is never taken), then the middle of the segment after it.
+    let k = (0..w.rope().segments).min_by(|&a, &b| (pc[a].1 - p.grasp_alpha_rad).abs().total_cmp(&(pc[b].1 - p.grasp_alpha_rad).abs())).unwrap_or(0);
+    let (a, b) = w.segment_ends(k);
+    let g = nalgebra::center(&a, &b);
+    let c = f.centre;
+    let (dx, dy) = (g.x - c[0], g.y - c[1]);
+    let n = dx.hypot(dy).max(1e-9);
+    let (ux, uy) = (dx / n, dy / n);
+    let yaw = ex.tcp.rotation.euler_angles().2;
+    let hover = ex.params.hover_z_m;
+    let saved = ex.params.speed_m_s;
+    let t = ex.tcp.translation.vector;
+    ex.move_to(w, &down(t.x, t.y, hover, yaw), false)?;
+    ex.move_to(w, &down(g.x, g.y, hover, yaw), false)?;
+    ex.move_to(w, &down(g.x, g.y, g.z, yaw), false)?;
+    ex.step(w, true)?;
+    let grasped_segment = match w.grasp() {
+        GraspState::Holding { segment } => Some(segment),
+        _ => None,
+    };
+    let slips0 = w.slips;
+    let mut max_lag = 0.0f64;
+    let mut end_move = 0.0f64;
+    let mut pulled = 0.0;
+    ex.params.speed_m_s = p.speed_m_s;
+    let steps = (p.distance_m / (p.speed_m_s * crate::world::TIMESTEP_S)).ceil() as usize;
+    let track = |w: &World, end_move: &mut f64| {
+        let e = end_xy(w);
+        *end_move = end_move.max((e[0] - end0[0]).hypot(e[1] - end0[1]));
+    };
+    for i in 1..=steps {
+        let s = p.distance_m * i as f64 / steps as f64;
+        let goal = down(g.x + ux * s, g.y + uy * s, g.z, yaw);
+        ex.tcp = goal;
+        ex.step(w, true)?;
+        max_lag = max_lag.max(w.grasp_lag_m);
+        track(w, &mut end_move);
+        if w.slips == slips0 {
+            pulled = s;
+        }
+    }
+    for _ in 0..(p.hold_s / crate::world::TIMESTEP_S).round() as usize {
+        ex.step(w, true)?;
+        max_lag = max_lag.max(w.grasp_lag_m);
+        track(w, &mut end_move);
+    }
+    let loaded = diagram(w);
+    let slipped = w.slips > slips0;
+    ex.step(w, false)?;
+    let t = ex.tcp.translation.vector;
+    ex.move_to(w, &down(t.x, t.y, hover, yaw), false)?;
+    ex.params.speed_m_s = saved;
+    ex.wait(w, p.settle_s, false)?;
+    track(w, &mut end_move);
+    let after = diagram(w);
+    let min_seg = ex.monitor.min_segment_distance_m;
+    let mut reasons = Vec::new();
+    if grasped_segment.is_none() {
+        reasons.push("the turn could not be grasped".to_string());
+    }
+    if !before.half_hitch {
+        reasons.push("no half hitch before the pull".into());
+    }
+    if !loaded.half_hitch {
+        reasons.push("no half hitch under load".into());
+    }
+    if !after.half_hitch {
+        reasons.push("no half hitch after the pull".into());
+    }
+    let dw = (loaded.winding_turns - before.winding_turns).abs().max((after.winding_turns - before.winding_turns).abs());
+    if dw >= p.max_winding_change {
+        reasons.push(format!("winding changed {dw:.2} turns"));
+    }
+    if end_move > p.max_end_move_m {
+        reasons.push(format!("the end moved {:.3} m", end_move));
+    }
+    if !(slipped || max_lag >= p.min_taut_lag_m) {
+        reasons.push(format!("the rope slid instead of going taut (grasp lag ≤ {max_lag:.4} m)"));
+    }
+    if min_seg <= 0.8 * d {
+        reasons.push(format!("interpenetration: segments {min_seg:.4} m apart"));
+    }
+    Ok(PullReport {
+        holds: reasons.is_empty(),
+        reasons,
+        grasped_segment,
+        pulled_m: pulled,
+        slipped,
+        max_lag_m: max_lag,
+        end_move_m: end_move,
+        winding_before: before.winding_turns,
+        winding_loaded: loaded.winding_turns,
+        winding_after: after.winding_turns,
+        half_hitch_loaded: loaded.half_hitch,
+        half_hitch_after: after.half_hitch,
+        min_segment_distance_m: min_seg,
+    })
+}

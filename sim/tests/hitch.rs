@@ -1,0 +1,88 @@
+//! Issue 4: a scripted ground-truth sequence of pick–place actions ties a half hitch that the
+//! checker accepts; its negative controls (end laid over, tuck skipped, ¾ wrap) are rejected;
+//! the same seed gives the same rope bit for bit. And the pull test ("holds", docs/sim.md):
+//! an untucked wrap fails it. The tie does not pass the pull test yet (ignored test below).
+
+use hitch_sim::hitch_test::{diagram, pull_test, PullTest};
+use hitch_sim::scripted::{ExecParams, Executor, HalfHitchPlan, TieOutcome, TieVariant};
+use hitch_sim::world::World;
+use rt_config::SimConfig;
+
+fn cfg() -> SimConfig {
+    SimConfig {
+        mujoco_plugin_dir: concat!(env!("CARGO_MANIFEST_DIR"), "/../.native/mujoco_plugin").into(),
+        ..SimConfig::default()
+    }
+}
+
+struct Tie {
+    world: World,
+    ex: Executor,
+    plan: HalfHitchPlan,
+    out: TieOutcome,
+    centreline: Vec<[f64; 3]>,
+}
+
+fn tie(seed: u64, variant: TieVariant) -> Tie {
+    let t0 = std::time::Instant::now();
+    let mut world = World::new(&cfg(), seed, 1.0).unwrap();
+    let plan = HalfHitchPlan { variant, ..HalfHitchPlan::default() };
+    let mut ex = Executor::new([0.6, 0.0], ExecParams::default());
+    let out = plan.execute(&mut world, &mut ex).unwrap();
+    let mut centreline = Vec::new();
+    world.centreline(&mut centreline);
+    eprintln!(
+        "seed {seed} {variant:?}: {} actions, all held {}, sim {:.1} s in {:.1} s, min segment distance {:.4} m",
+        out.actions,
+        out.all_held,
+        world.time_s(),
+        t0.elapsed().as_secs_f64(),
+        ex.monitor.min_segment_distance_m
+    );
+    Tie { world, ex, plan, out, centreline }
+}
+
+#[test]
+fn a_scripted_half_hitch_is_formed_and_its_negative_controls_are_rejected() {
+    for seed in [1, 2, 3] {
+        let t = tie(seed, TieVariant::HalfHitch);
+        let d = t.world.rope().diameter_m;
+        let r = diagram(&t.world);
+        eprintln!("  {r:?}");
+        assert!(r.valid && r.half_hitch, "seed {seed}: not a half hitch: {r:?}");
+        assert!(r.tail_m.unwrap() >= 0.03);
+        assert!(t.out.all_held, "seed {seed}: a grasp slipped");
+        assert!(t.ex.monitor.min_segment_distance_m > 0.8 * d, "seed {seed}: interpenetration {}", t.ex.monitor.min_segment_distance_m);
+        if seed == 1 {
+            let again = tie(seed, TieVariant::HalfHitch);
+            assert_eq!(t.centreline, again.centreline, "same seed, same tie → same rope, bit for bit");
+        }
+    }
+    for variant in [TieVariant::EndOver, TieVariant::TuckSkipped, TieVariant::ThreeQuarter] {
+        let t = tie(1, variant);
+        let r = diagram(&t.world);
+        eprintln!("  {r:?}");
+        assert!(!r.half_hitch, "{variant:?} accepted: {r:?}");
+        assert!(t.ex.monitor.min_segment_distance_m > 0.8 * t.world.rope().diameter_m, "{variant:?}: interpenetration");
+    }
+}
+
+#[test]
+fn the_pull_test_rejects_an_untucked_wrap() {
+    let mut t = tie(1, TieVariant::TuckSkipped);
+    let f = t.plan.frame_with_sense(&t.world, t.out.sense);
+    let p = pull_test(&mut t.world, &mut t.ex, &f, &PullTest::default()).unwrap();
+    eprintln!("{p:?}");
+    assert!(!p.holds);
+    assert!(p.end_move_m > PullTest::default().max_end_move_m, "the untucked end slides: {p:?}");
+}
+
+#[test]
+#[ignore = "the scripted tie is formed but does not hold yet: under the pull the end slides ~6 cm through the nip (docs/sim.md, 'Pull test')"]
+fn a_scripted_half_hitch_holds_under_the_pull_test() {
+    let mut t = tie(1, TieVariant::HalfHitch);
+    let f = t.plan.frame_with_sense(&t.world, t.out.sense);
+    let p = pull_test(&mut t.world, &mut t.ex, &f, &PullTest::default()).unwrap();
+    eprintln!("{p:?}");
+    assert!(p.holds, "{:?}", p.reasons);
+}
