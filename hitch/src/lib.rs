@@ -171,7 +171,7 @@ pub fn cluster(o: &ClusterOptions) -> anyhow::Result<String> {
         }
         labels
     } else {
-        let mut db = Dbscan::new(n.max(1), 1 << 22);
+        let mut db = Dbscan::new(n.max(1));
         let (mut labels, mut core) = (vec![0i32; n], vec![false; n]);
         let t0 = Instant::now();
         let s = db.run(&pts, o.params.eps_m, o.params.min_samples, &mut labels, &mut core)?;

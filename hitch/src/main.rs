@@ -91,7 +91,7 @@ enum Cmd {
         #[arg(long, default_value_t = 0)]
         seed: u64,
         /// K-means restarts per cluster (best inertia kept).
-        #[arg(long, default_value_t = 30)]
+        #[arg(long, default_value_t = 10)]
         n_init: usize,
         #[arg(long, default_value_t = 0.01)]
         svd_radius: f64,

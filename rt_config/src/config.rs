@@ -270,7 +270,7 @@ impl Default for PerceptionConfig {
             min_cluster_points: 30,
             n_keypoints: 20,
             kmeans_seed: 0,
-            kmeans_n_init: 30,
+            kmeans_n_init: 10,
             kmeans_max_iter: 300,
             svd_radius_m: 0.01,
             rt: RtConfig::default(),

@@ -29,13 +29,16 @@ struct Args {
     #[arg(long)]
     no_peers: bool,
     /// K-means restarts (as perception.kmeans_n_init).
-    #[arg(long, default_value_t = 30)]
+    #[arg(long, default_value_t = 10)]
     n_init: usize,
     #[arg(long, default_value = "../shared/data/clouds")]
     clouds: PathBuf,
     /// Profile aid: run only DBSCAN on this shared cloud (5k, 20k, 60k, native640) and exit.
     #[arg(long)]
     only_dbscan: Option<String>,
+    /// Profile aid: run only the synthetic 640×480 frame.
+    #[arg(long)]
+    only_frame: bool,
 }
 
 fn hist() -> Histogram<u64> {
@@ -100,7 +103,7 @@ fn main() -> anyhow::Result<()> {
     let params = ClusterParams { kmeans_n_init: args.n_init, ..ClusterParams::default() };
     if let Some(name) = &args.only_dbscan {
         let cloud = load(&args.clouds.join(format!("rope_{name}.npy")))?;
-        let mut db = hitch_perception::dbscan::Dbscan::new(cloud.len(), 1 << 22);
+        let mut db = hitch_perception::dbscan::Dbscan::new(cloud.len());
         let (mut l, mut c) = (vec![0; cloud.len()], vec![false; cloud.len()]);
         let mut h = hist();
         for _ in 0..args.reps {
@@ -118,7 +121,8 @@ fn main() -> anyhow::Result<()> {
     );
     println!("{:<11} {:<22} {:>6} {:>11} {:>11} {:>11}", "input", "stage", "count", "p50", "p99", "max");
     let mut ratio_lines = Vec::new();
-    for name in ["5k", "20k", "60k", "native640"] {
+    let names: &[&str] = if args.only_frame { &[] } else { &["5k", "20k", "60k", "native640"] };
+    for &name in names {
         let path = args.clouds.join(format!("rope_{name}.npy"));
         let cloud = load(&path)?;
         let mut c = RopeClusterer::new(cloud.len());

@@ -1,4 +1,4 @@
-//! Exact DBSCAN on a uniform grid (the Gunawan / Wang–Gu–Shun cell idea), one thread, no
+//! Exact DBSCAN on a hashed uniform grid (the Gunawan / Wang–Gu–Shun cell idea), one thread, no
 //! allocation after construction.
 //!
 //! Semantics are scikit-learn's: a point is *core* when at least `min_samples` points (itself
@@ -10,12 +10,27 @@
 //!
 //! Grid: cells of side eps/√3, so any two points of one cell are within eps: a cell holding
 //! ≥ min_samples points makes all of them core without a distance test. Neighbour cells are those
-//! within two cells in x, y and z. Cells are found through a dense 2-D table of (x, y) columns
-//! over the cloud's bounding box, each column listing its cells sorted by z.
+//! within two cells in x, y and z. Only non-empty cells exist: an open-addressing hash from the
+//! cell's (x, y, z) to its index, and the cells sorted by (x, y, z) so that the order (and every
+//! result) is the same for any order of the input. Each cell keeps the tight bounding box of its
+//! points and of its core points: whole cells are accepted or rejected by box distances, point
+//! pairs are only tested where a box straddles eps.
 
 use thiserror::Error;
 
 pub const NOISE: i32 = -1;
+
+
+/// Cell coordinates are stored biased by this, in 21 bits each.
+const BIAS: i64 = 1 << 20;
+/// Largest |coordinate| / side accepted (the biased coordinate stays in 21 bits, with room for
+/// the ±2 stencil). Exactness never rests on which cell rounding put a point in: every distance
+/// decision is made in f64 on the points themselves or on tight boxes of them; cells only have to
+/// keep points within eps inside the ±2-cell stencil (1.73 cells + rounding < 2).
+const COORD_LIMIT: f64 = (BIAS - 3) as f64;
+/// Cells of slack when bounding distances by ring counts (covers rounding in cell coordinates).
+const CELL_SLACK: f64 = 0.01;
+const EMPTY: u64 = u64::MAX;
 
 #[derive(Debug, Error, PartialEq)]
 pub enum DbscanError {
@@ -27,54 +42,59 @@ pub enum DbscanError {
     OverCapacity { n: usize, capacity: usize },
     #[error("point {index} is not finite")]
     NonFinite { index: usize },
-    #[error("the cloud spans {cells} grid columns, more than the {max} this instance holds (eps too small for the extent)")]
-    TooManyColumns { cells: usize, max: usize },
+    #[error("point {index} lies more than 2^20 grid cells (of eps/√3) from the origin: eps too small for the coordinates")]
+    OutOfRange { index: usize },
 }
 
-#[derive(Debug, Clone, Copy, Default)]
+#[derive(Debug, Clone, Copy)]
 struct Cell {
-    key_z: i32,
-    /// Cell coordinates in x and y (the column).
-    key_x: i32,
-    key_y: i32,
-    /// Lower corner of the cell's cube in space.
-    corner: [f64; 3],
+    key: u64,
     /// Range in `sorted` (points of this cell).
     start: u32,
     len: u32,
-    /// Number of core points in this cell.
-    core_count: u32,
+    /// Tight bounding box of the cell's points.
+    lo: [f64; 3],
+    hi: [f64; 3],
+}
+
+/// Tight bounding box of a cell's core points.
+#[derive(Debug, Clone, Copy)]
+struct CoreBox {
+    lo: [f64; 3],
+    hi: [f64; 3],
 }
 
 /// Reusable DBSCAN state sized for `capacity` points.
 pub struct Dbscan {
     capacity: usize,
-    max_columns: usize,
-    // Per point (input order).
-    col_of: Vec<u32>,
-    cz: Vec<i32>,
+    // Per point (input order): the cell's index in insertion order.
+    cell_of: Vec<u32>,
     // Per point (grouped by cell).
     sorted: Vec<u32>,
-    scratch: Vec<u32>,
-    sorted_z: Vec<i32>,
-    scratch_z: Vec<i32>,
-    scratch_i: Vec<u32>,
     sorted_xyz: Vec<[f64; 3]>,
     sorted_core: Vec<bool>,
-    // Cells and columns.
+    // Cells in insertion order, then sorted.
+    ins_key: Vec<u64>,
+    ins_count: Vec<u32>,
+    ins_slot: Vec<u32>,
+    order: Vec<u32>,
+    rank: Vec<u32>,
+    cursor: Vec<u32>,
     cells: Vec<Cell>,
-    col_start: Vec<u32>,
-    col_len: Vec<u32>,
-    col_touched: Vec<u32>,
+    core_box: Vec<CoreBox>,
+    /// Per cell, its number of core points.
+    core_count: Vec<u32>,
     parent: Vec<u32>,
     cell_label: Vec<i32>,
-    nx: usize,
-    ny: usize,
+    // Open-addressing hash: key → cell index (sorted order once `run` returns).
+    table_key: Vec<u64>,
+    table_val: Vec<u32>,
+    table_bits: u32,
     /// Per cell, its neighbour cells (±2 in x, y, z; itself first, then nearest cubes first).
     nbr: Vec<u32>,
     nbr_start: Vec<u32>,
-    buckets: Vec<u32>,
-    lo: [f64; 3],
+    /// Per cell, where the neighbours after it (in grid order) start in `nbr`.
+    nbr_fwd: Vec<u32>,
     inv_side: f64,
     side: f64,
     n_last: usize,
@@ -88,34 +108,59 @@ pub struct DbscanSummary {
     pub noise: usize,
 }
 
+#[inline(always)]
+fn pack(x: i64, y: i64, z: i64) -> u64 {
+    ((x as u64) << 42) | ((y as u64) << 21) | z as u64
+}
+
+#[inline(always)]
+fn unpack(key: u64) -> [i64; 3] {
+    [(key >> 42) as i64, ((key >> 21) & 0x1F_FFFF) as i64, (key & 0x1F_FFFF) as i64]
+}
+
+/// Biased cell coordinate of a coordinate already divided by the side (|x| ≤ COORD_LIMIT):
+/// the biased value is positive, so truncation is floor (no libm call: baseline x86-64 has no
+/// SSE4.1 `roundsd`).
+#[inline(always)]
+fn cell_coord(x: f64) -> i64 {
+    (x + BIAS as f64) as i64
+}
+
+#[inline(always)]
+fn hash(key: u64, bits: u32) -> usize {
+    (key.wrapping_mul(0x9E37_79B9_7F4A_7C15) >> (64 - bits)) as usize
+}
+
+const MIN_TABLE_BITS: u32 = 12;
+
 impl Dbscan {
-    /// `capacity` points; up to `max_columns` grid columns (x·y cells of side eps/√3 over the
-    /// cloud's bounding box; 1<<22 columns = 16 MiB of tables).
-    pub fn new(capacity: usize, max_columns: usize) -> Dbscan {
+    /// Sized for `capacity` points (at most that many cells; the hash table grows as a run needs
+    /// it, up to 16 slots per point).
+    pub fn new(capacity: usize) -> Dbscan {
+        let table = (16 * capacity.max(1)).next_power_of_two().max(1 << MIN_TABLE_BITS);
         Dbscan {
             capacity,
-            max_columns,
-            col_of: vec![0; capacity],
-            cz: vec![0; capacity],
+            cell_of: vec![0; capacity],
             sorted: vec![0; capacity],
-            scratch: vec![0; capacity],
-            sorted_z: vec![0; capacity],
-            scratch_z: vec![0; capacity],
-            scratch_i: vec![0; capacity],
             sorted_xyz: vec![[0.0; 3]; capacity],
             sorted_core: vec![false; capacity],
+            ins_key: Vec::with_capacity(capacity),
+            ins_count: Vec::with_capacity(capacity),
+            ins_slot: Vec::with_capacity(capacity),
+            order: Vec::with_capacity(capacity),
+            rank: Vec::with_capacity(capacity),
+            cursor: Vec::with_capacity(capacity),
             cells: Vec::with_capacity(capacity),
-            col_start: vec![0; max_columns],
-            col_len: vec![0; max_columns],
-            col_touched: Vec::with_capacity(capacity),
+            core_box: Vec::with_capacity(capacity),
+            core_count: Vec::with_capacity(capacity),
             parent: Vec::with_capacity(capacity),
             cell_label: Vec::with_capacity(capacity),
-            nx: 0,
-            ny: 0,
+            table_key: vec![EMPTY; table],
+            table_val: vec![0; table],
+            table_bits: MIN_TABLE_BITS,
             nbr: Vec::with_capacity(capacity * 8),
             nbr_start: Vec::with_capacity(capacity + 1),
-            buckets: vec![0; 4 * 125],
-            lo: [0.0; 3],
+            nbr_fwd: Vec::with_capacity(capacity),
             inv_side: 0.0,
             side: 0.0,
             n_last: 0,
@@ -124,6 +169,62 @@ impl Dbscan {
 
     pub fn capacity(&self) -> usize {
         self.capacity
+    }
+
+    /// Cell index of `key` (inserting it with a zero count if new).
+    #[inline(never)]
+    fn lookup_or_insert(&mut self, key: u64) -> u32 {
+        let mask = (1usize << self.table_bits) - 1;
+        let mut s = hash(key, self.table_bits);
+        loop {
+            let k = self.table_key[s];
+            if k == key {
+                return self.table_val[s];
+            }
+            if k == EMPTY {
+                break;
+            }
+            s = (s + 1) & mask;
+        }
+        let id = self.ins_key.len() as u32;
+        self.table_key[s] = key;
+        self.table_val[s] = id;
+        self.ins_key.push(key);
+        self.ins_count.push(0);
+        self.ins_slot.push(s as u32);
+        // Keep the load under 1/8: double and re-insert every cell (cells are few).
+        if 8 * self.ins_key.len() > (1 << self.table_bits) && (2usize << self.table_bits) <= self.table_key.len() {
+            self.table_key[..1 << self.table_bits].fill(EMPTY);
+            self.table_bits += 1;
+            let mask = (1usize << self.table_bits) - 1;
+            for (c, &k) in self.ins_key.iter().enumerate() {
+                let mut s = hash(k, self.table_bits);
+                while self.table_key[s] != EMPTY {
+                    s = (s + 1) & mask;
+                }
+                self.table_key[s] = k;
+                self.table_val[s] = c as u32;
+                self.ins_slot[c] = s as u32;
+            }
+        }
+        id
+    }
+
+    /// Cell index (sorted order) of `key`, after a run.
+    #[inline]
+    fn lookup(&self, key: u64) -> Option<usize> {
+        let mask = (1usize << self.table_bits) - 1;
+        let mut s = hash(key, self.table_bits);
+        loop {
+            let k = self.table_key[s];
+            if k == key {
+                return Some(self.table_val[s] as usize);
+            }
+            if k == EMPTY {
+                return None;
+            }
+            s = (s + 1) & mask;
+        }
     }
 
     /// Clusters `points`; writes a label per point (cluster 0.., or `NOISE`) and the core flag.
@@ -147,254 +248,215 @@ impl Dbscan {
             return Err(DbscanError::OverCapacity { n, capacity: self.capacity });
         }
         assert!(labels.len() >= n && core.len() >= n, "output slices shorter than the cloud");
-        // The grid of the previous run stayed queryable until now: clear what it touched.
-        for &c in &self.col_touched {
-            self.col_start[c as usize] = 0;
-            self.col_len[c as usize] = 0;
-        }
-        self.col_touched.clear();
+        // Forget the previous run (its grid stayed queryable until now).
+        self.table_key[..1 << self.table_bits].fill(EMPTY);
+        self.table_bits = MIN_TABLE_BITS;
+        self.ins_key.clear();
+        self.ins_count.clear();
+        self.ins_slot.clear();
         self.cells.clear();
         self.n_last = 0;
-        if n == 0 {
-            return Ok(DbscanSummary { clusters: 0, core: 0, noise: 0 });
-        }
         let eps2 = eps * eps;
-        // Cell-level shortcuts only decide clear cases; anything within rounding distance of eps
-        // is tested point by point.
+        // Box shortcuts only decide clear cases; anything within rounding distance of eps is
+        // tested point by point.
         let (eps2_lo, eps2_hi) = (eps2 * (1.0 - 1e-9), eps2 * (1.0 + 1e-9));
         // Slightly under eps/√3 so rounding never makes a cell's diagonal exceed eps.
         let side = eps / 3f64.sqrt() * (1.0 - 1e-9);
         let inv = 1.0 / side;
-
-        // Bounding box (and the finiteness check every later pass relies on).
-        let mut lo = [f64::INFINITY; 3];
-        let mut hi = [f64::NEG_INFINITY; 3];
-        for (i, p) in points.iter().enumerate() {
-            let v = [p[0] as f64, p[1] as f64, p[2] as f64];
-            if !(v[0].is_finite() && v[1].is_finite() && v[2].is_finite()) {
-                return Err(DbscanError::NonFinite { index: i });
-            }
-            for k in 0..3 {
-                lo[k] = lo[k].min(v[k]);
-                hi[k] = hi[k].max(v[k]);
-            }
-        }
-        // Cell coordinates are monotonic in the coordinates, so the box's corner has the largest.
-        let nx = ((hi[0] - lo[0]) * inv) as i64 + 1;
-        let ny = ((hi[1] - lo[1]) * inv) as i64 + 1;
-        let columns = (nx * ny) as usize;
-        if columns > self.max_columns {
-            return Err(DbscanError::TooManyColumns { cells: columns, max: self.max_columns });
-        }
-        let ny_u = ny as usize;
-        self.nx = nx as usize;
-        self.ny = ny_u;
-        self.lo = lo;
         self.inv_side = inv;
         self.side = side;
 
-        // Cell coordinates (non-negative by construction, so truncation is floor) and column
-        // counts, in one pass.
+        // Pass 1: finiteness, cell of each point, counts. The table is kept sparse (load ≤ 1/8)
+        // so that the first slot probed almost always holds the key: one predictable branch per
+        // point even when the input is shuffled.
         for (i, p) in points.iter().enumerate() {
-            let x = ((p[0] as f64 - lo[0]) * inv) as usize;
-            let y = ((p[1] as f64 - lo[1]) * inv) as usize;
-            let z = ((p[2] as f64 - lo[2]) * inv) as i32;
-            let c = x * ny_u + y;
-            self.col_of[i] = c as u32;
-            self.cz[i] = z;
-            if self.col_len[c] == 0 {
-                self.col_touched.push(c as u32);
-            }
-            self.col_len[c] += 1;
-        }
-        // Columns in (x, y) order make the cell order canonical (independent of input order).
-        self.col_touched.sort_unstable();
-        let mut acc = 0u32;
-        for &c in &self.col_touched {
-            let c = c as usize;
-            self.col_start[c] = acc;
-            acc += self.col_len[c];
-            self.col_len[c] = 0; // reused as a fill cursor
-        }
-        for i in 0..n {
-            let c = self.col_of[i] as usize;
-            let slot = (self.col_start[c] + self.col_len[c]) as usize;
-            self.sorted[slot] = i as u32;
-            self.sorted_z[slot] = self.cz[i];
-            self.col_len[c] += 1;
-        }
-        // Within each column: order by z (counting sort; columns are short in z), cut into cells.
-        // Order inside a cell does not matter to anyone (k-means seeds from per-cell sums).
-        self.cells.clear();
-        for ci in 0..self.col_touched.len() {
-            let c = self.col_touched[ci] as usize;
-            let (s, l) = (self.col_start[c] as usize, self.col_len[c] as usize);
-            let (mut zmin, mut zmax) = (i32::MAX, i32::MIN);
-            for &z in &self.sorted_z[s..s + l] {
-                zmin = zmin.min(z);
-                zmax = zmax.max(z);
-            }
-            let span = (zmax - zmin) as usize + 1;
-            if l > 1 && span > 1 {
-                if span <= 64 {
-                    let mut count = [0u32; 65];
-                    for &z in &self.sorted_z[s..s + l] {
-                        count[(z - zmin) as usize + 1] += 1;
-                    }
-                    for b in 1..=span {
-                        count[b] += count[b - 1];
-                    }
-                    self.scratch[..l].copy_from_slice(&self.sorted[s..s + l]);
-                    self.scratch_z[..l].copy_from_slice(&self.sorted_z[s..s + l]);
-                    for t in 0..l {
-                        let z = self.scratch_z[t];
-                        let b = (z - zmin) as usize;
-                        let at = s + count[b] as usize;
-                        self.sorted[at] = self.scratch[t];
-                        self.sorted_z[at] = z;
-                        count[b] += 1;
-                    }
+            let v = [p[0] as f64 * inv, p[1] as f64 * inv, p[2] as f64 * inv];
+            // One test catches NaN, ±inf and out of range (NaN fails every comparison).
+            if !(v[0].abs() <= COORD_LIMIT && v[1].abs() <= COORD_LIMIT && v[2].abs() <= COORD_LIMIT) {
+                return Err(if p.iter().all(|x| x.is_finite()) {
+                    DbscanError::OutOfRange { index: i }
                 } else {
-                    // A column spanning many cells in z: sort positions by z (no allocation).
-                    for t in 0..l {
-                        self.scratch[t] = (s + t) as u32;
-                    }
-                    let sz = &self.sorted_z;
-                    self.scratch[..l].sort_unstable_by_key(|&t| sz[t as usize]);
-                    for t in 0..l {
-                        let from = self.scratch[t] as usize;
-                        self.scratch_z[t] = self.sorted_z[from];
-                        self.scratch_i[t] = self.sorted[from];
-                    }
-                    self.sorted[s..s + l].copy_from_slice(&self.scratch_i[..l]);
-                    self.sorted_z[s..s + l].copy_from_slice(&self.scratch_z[..l]);
-                }
-            }
-            let first_cell = self.cells.len() as u32;
-            let mut j = s;
-            while j < s + l {
-                let z = self.sorted_z[j];
-                let mut e = j + 1;
-                while e < s + l && self.sorted_z[e] == z {
-                    e += 1;
-                }
-                let (kx, ky) = ((c / ny_u) as i32, (c % ny_u) as i32);
-                let corner = [lo[0] + kx as f64 * side, lo[1] + ky as f64 * side, lo[2] + z as f64 * side];
-                self.cells.push(Cell {
-                    key_z: z,
-                    key_x: kx,
-                    key_y: ky,
-                    corner,
-                    start: j as u32,
-                    len: (e - j) as u32,
-                    core_count: 0,
+                    DbscanError::NonFinite { index: i }
                 });
-                j = e;
             }
-            // From here on a column's start/len index cells, not points.
-            self.col_start[c] = first_cell;
-            self.col_len[c] = self.cells.len() as u32 - first_cell;
+            let key = pack(cell_coord(v[0]), cell_coord(v[1]), cell_coord(v[2]));
+            let s = hash(key, self.table_bits);
+            let id = if self.table_key[s] == key { self.table_val[s] } else { self.lookup_or_insert(key) };
+            self.cell_of[i] = id;
+            self.ins_count[id as usize] += 1;
         }
-        for j in 0..n {
-            let p = points[self.sorted[j] as usize];
-            self.sorted_xyz[j] = [p[0] as f64, p[1] as f64, p[2] as f64];
+        if n == 0 {
+            return Ok(DbscanSummary { clusters: 0, core: 0, noise: 0 });
         }
 
-        // Neighbour lists, once per cell, nearest cubes first so that counting stops early.
-        let ncells = self.cells.len();
-        self.nbr.clear();
-        self.nbr_start.clear();
-        for ci in 0..ncells {
-            self.nbr_start.push(self.nbr.len() as u32);
-            let me = self.cells[ci];
-            let mut fill = [0usize; 4];
-            self.for_each_neighbor_cell(ci, ny_u, |this, nc| {
-                let o = this.cells[nc];
-                let far = ((o.key_x - me.key_x).abs() == 2) as usize
-                    + ((o.key_y - me.key_y).abs() == 2) as usize
-                    + ((o.key_z - me.key_z).abs() == 2) as usize;
-                this.buckets[far * 125 + fill[far]] = nc as u32;
-                fill[far] += 1;
-                false
+        // Cells in (x, y, z) order: canonical, and what the neighbour scan below needs.
+        let ncells = self.ins_key.len();
+        self.order.clear();
+        self.order.extend(0..ncells as u32);
+        let keys = &self.ins_key;
+        self.order.sort_unstable_by_key(|&c| keys[c as usize]);
+        self.rank.clear();
+        self.rank.resize(ncells, 0);
+        self.cursor.clear();
+        let mut acc = 0u32;
+        for (new, &old) in self.order.iter().enumerate() {
+            let old = old as usize;
+            self.rank[old] = new as u32;
+            self.table_val[self.ins_slot[old] as usize] = new as u32;
+            let len = self.ins_count[old];
+            self.cells.push(Cell {
+                key: self.ins_key[old],
+                start: acc,
+                len,
+                lo: [f64::INFINITY; 3],
+                hi: [f64::NEG_INFINITY; 3],
             });
-            for b in 0..4 {
-                let (s0, s1) = (b * 125, b * 125 + fill[b]);
-                for t in s0..s1 {
-                    let v = self.buckets[t];
-                    self.nbr.push(v);
+            self.cursor.push(acc);
+            acc += len;
+        }
+        // Pass 2: points grouped by cell, in f64.
+        for i in 0..n {
+            let c = self.rank[self.cell_of[i] as usize] as usize;
+            let slot = self.cursor[c] as usize;
+            self.cursor[c] += 1;
+            self.sorted[slot] = i as u32;
+        }
+        // Gathered (random reads overlap; random 24-byte writes would not).
+        for (q, &i) in self.sorted_xyz[..n].iter_mut().zip(&self.sorted[..n]) {
+            let p = points[i as usize];
+            *q = [p[0] as f64, p[1] as f64, p[2] as f64];
+        }
+        for cell in self.cells.iter_mut() {
+            let (mut lo, mut hi) = (cell.lo, cell.hi);
+            for q in &self.sorted_xyz[cell.start as usize..(cell.start + cell.len) as usize] {
+                // Plain compares (finite input): no NaN handling in the inner loop.
+                for k in 0..3 {
+                    lo[k] = if q[k] < lo[k] { q[k] } else { lo[k] };
+                    hi[k] = if q[k] > hi[k] { q[k] } else { hi[k] };
                 }
             }
+            cell.lo = lo;
+            cell.hi = hi;
         }
-        self.nbr_start.push(self.nbr.len() as u32);
 
-        // Core points.
+        self.build_neighbours();
+
+        // Core points (and the tight box of each cell's core points). Per cell first: neighbour
+        // cells wholly within eps of the whole cell count for every point at once, those wholly
+        // out of reach are dropped; only the rest ("straddling") are tested per point.
+        self.core_box.clear();
+        self.core_count.clear();
+        let mut straddle = [0u32; 128];
         for ci in 0..ncells {
             let cell = self.cells[ci];
             let range = cell.start as usize..(cell.start + cell.len) as usize;
-            if cell.len as usize >= min_samples {
+            let (s, e) = (self.nbr_start[ci] as usize + 1, self.nbr_start[ci + 1] as usize);
+            let mut n_straddle = 0;
+            // Upper bound on any point's count: base plus every straddling cell.
+            let mut reach = 0usize;
+            // Own cell: all within eps of each other when its box's diagonal is (the cube's is
+            // under eps; the box is the proof, whatever rounding placed the points).
+            let own_whole = box_box_d2(&cell.lo, &cell.hi, &cell.lo, &cell.hi).1 <= eps2_lo;
+            let mut base = if own_whole { cell.len as usize } else { 0 };
+            if !own_whole {
+                straddle[0] = ci as u32;
+                n_straddle = 1;
+                reach = cell.len as usize;
+            }
+            if base < min_samples {
+                for t in s..e {
+                    let nc = self.nbr[t];
+                    let other = &self.cells[nc as usize];
+                    let (dmin, dmax) = box_box_d2(&cell.lo, &cell.hi, &other.lo, &other.hi);
+                    if dmin > eps2_hi {
+                        continue;
+                    }
+                    if dmax <= eps2_lo {
+                        base += other.len as usize;
+                    } else {
+                        straddle[n_straddle] = nc;
+                        n_straddle += 1;
+                        reach += other.len as usize;
+                    }
+                }
+            }
+            if base >= min_samples {
                 self.sorted_core[range].fill(true);
-                self.cells[ci].core_count = cell.len;
+                self.core_count.push(cell.len);
+                self.core_box.push(CoreBox { lo: cell.lo, hi: cell.hi });
                 continue;
             }
             let mut core_count = 0;
+            let mut bx = CoreBox { lo: [f64::INFINITY; 3], hi: [f64::NEG_INFINITY; 3] };
+            if base + reach < min_samples {
+                // Sparse: no point of this cell can reach min_samples.
+                self.sorted_core[range].fill(false);
+                self.core_count.push(0);
+                self.core_box.push(bx);
+                continue;
+            }
             for j in range {
                 let p = self.sorted_xyz[j];
-                let mut count = cell.len as usize; // own cell: all within eps
-                let done = self.for_each_nbr(ci, |this, nc| {
-                    if nc == ci {
-                        return false;
-                    }
-                    let other = this.cells[nc];
-                    // Whole cells out of reach or entirely within reach need no point tests.
-                    let (dmin, dmax) = this.point_box_d2(&p, &other);
-                    if dmin > eps2_hi {
-                        return false;
-                    }
-                    if dmax <= eps2_lo {
-                        count += other.len as usize;
-                        return count >= min_samples;
-                    }
-                    for k in other.start..other.start + other.len {
-                        if dist2(&p, &this.sorted_xyz[k as usize]) <= eps2 {
-                            count += 1;
-                            if count >= min_samples {
-                                return true;
+                let mut count = base;
+                let mut left = reach;
+                for &nc in &straddle[..n_straddle] {
+                    let other = &self.cells[nc as usize];
+                    left -= other.len as usize;
+                    let (dmin, dmax) = box_d2(&p, &other.lo, &other.hi);
+                    if dmin <= eps2_hi {
+                        if dmax <= eps2_lo {
+                            count += other.len as usize;
+                        } else {
+                            for q in &self.sorted_xyz[other.start as usize..(other.start + other.len) as usize] {
+                                count += (dist2(&p, q) <= eps2) as usize;
                             }
                         }
                     }
-                    false
-                });
-                let is_core = done || count >= min_samples;
+                    // Decided either way: enough, or too few left to get there.
+                    if count >= min_samples || count + left < min_samples {
+                        break;
+                    }
+                }
+                let is_core = count >= min_samples;
                 self.sorted_core[j] = is_core;
-                core_count += is_core as u32;
+                if is_core {
+                    core_count += 1;
+                    for k in 0..3 {
+                        bx.lo[k] = bx.lo[k].min(p[k]);
+                        bx.hi[k] = bx.hi[k].max(p[k]);
+                    }
+                }
             }
-            self.cells[ci].core_count = core_count;
+            self.core_count.push(core_count);
+            self.core_box.push(bx);
         }
 
-        // Union cells that hold core points within eps of each other.
+        // Union cells that hold core points within eps of each other: each pair once, from the
+        // lower cell (its list's forward part).
         self.parent.clear();
         self.parent.extend(0..ncells as u32);
         for ci in 0..ncells {
-            if self.cells[ci].core_count == 0 {
+            if self.core_count[ci] == 0 {
                 continue;
             }
             // Root of ci's set, refreshed only after a union.
             let mut ra = find(&mut self.parent, ci as u32);
-            self.for_each_nbr(ci, |this, nc| {
-                if nc <= ci || this.cells[nc].core_count == 0 {
-                    return false;
+            let (s, e) = (self.nbr_fwd[ci] as usize, self.nbr_start[ci + 1] as usize);
+            for t in s..e {
+                let nc = self.nbr[t] as usize;
+                if self.core_count[nc] == 0 {
+                    continue;
                 }
-                let rb = find(&mut this.parent, nc as u32);
+                let rb = find(&mut self.parent, nc as u32);
                 if ra == rb {
-                    return false;
+                    continue;
                 }
-                if this.cells_touch(ci, nc, eps2) {
+                if self.cells_touch(ci, nc, eps2) {
                     let (lo_r, hi_r) = if ra < rb { (ra, rb) } else { (rb, ra) };
-                    this.parent[hi_r as usize] = lo_r;
+                    self.parent[hi_r as usize] = lo_r;
                     ra = lo_r;
                 }
-                false
-            });
+            }
         }
 
         // Cluster ids by first core cell in grid order.
@@ -402,7 +464,7 @@ impl Dbscan {
         self.cell_label.resize(ncells, NOISE);
         let mut clusters = 0i32;
         for ci in 0..ncells {
-            if self.cells[ci].core_count == 0 {
+            if self.core_count[ci] == 0 {
                 continue;
             }
             let r = find(&mut self.parent, ci as u32) as usize;
@@ -418,7 +480,17 @@ impl Dbscan {
         let (mut n_core, mut n_noise) = (0, 0);
         for ci in 0..ncells {
             let cell = self.cells[ci];
-            for j in cell.start as usize..(cell.start + cell.len) as usize {
+            let range = cell.start as usize..(cell.start + cell.len) as usize;
+            if self.core_count[ci] == cell.len {
+                let l = self.cell_label[ci];
+                for &i in &self.sorted[range] {
+                    labels[i as usize] = l;
+                    core[i as usize] = true;
+                }
+                n_core += cell.len as usize;
+                continue;
+            }
+            for j in range {
                 let i = self.sorted[j] as usize;
                 if self.sorted_core[j] {
                     labels[i] = self.cell_label[ci];
@@ -429,26 +501,27 @@ impl Dbscan {
                 core[i] = false;
                 let p = self.sorted_xyz[j];
                 let mut best = (f64::INFINITY, NOISE);
-                self.for_each_nbr(ci, |this, nc| {
-                    if this.cells[nc].core_count == 0 {
-                        return false;
+                let (s, e) = (self.nbr_start[ci] as usize, self.nbr_start[ci + 1] as usize);
+                for t in s..e {
+                    let nc = self.nbr[t] as usize;
+                    let other = self.cells[nc];
+                    if self.core_count[nc] == 0 {
+                        continue;
                     }
-                    let other = this.cells[nc];
-                    if this.point_box_d2(&p, &other).0 > eps2_hi {
-                        return false;
+                    let b = self.core_box[nc];
+                    if box_d2(&p, &b.lo, &b.hi).0 > eps2_hi.min(best.0) {
+                        continue;
                     }
-                    for k in other.start..other.start + other.len {
-                        let k = k as usize;
-                        if !this.sorted_core[k] {
+                    for k in other.start as usize..(other.start + other.len) as usize {
+                        if !self.sorted_core[k] {
                             continue;
                         }
-                        let d = dist2(&p, &this.sorted_xyz[k]);
+                        let d = dist2(&p, &self.sorted_xyz[k]);
                         if d <= eps2 && d < best.0 {
-                            best = (d, this.cell_label[nc]);
+                            best = (d, self.cell_label[nc]);
                         }
                     }
-                    false
-                });
+                }
                 labels[i] = best.1;
                 if best.1 == NOISE {
                     n_noise += 1;
@@ -460,39 +533,88 @@ impl Dbscan {
         Ok(DbscanSummary { clusters: clusters as usize, core: n_core, noise: n_noise })
     }
 
+    /// Neighbour lists (cells within ±2 in x, y, z; itself first), one merge pass. Cells are
+    /// sorted by (x, y, z), so for each dx the five columns (x+dx, y−2..y+2) are one contiguous
+    /// run of the sorted cells, and its start only moves forward as the cell does: five cursors,
+    /// and a branch-free |dz| ≤ 2 filter over each run.
+    fn build_neighbours(&mut self) {
+        let ncells = self.cells.len();
+        self.nbr.clear();
+        self.nbr_start.clear();
+        self.nbr_fwd.clear();
+        // The sorted keys, contiguous (the first pass's insertion-order keys are not needed).
+        for (k, c) in self.ins_key.iter_mut().zip(&self.cells) {
+            *k = c.key;
+        }
+        let keys = &self.ins_key[..ncells];
+        let mut cur = [0usize; 5];
+        // At most 125 cells in a 5×5×5 block.
+        let mut list = [0u32; 128];
+        for ci in 0..ncells {
+            self.nbr_start.push(self.nbr.len() as u32);
+            let me = unpack(keys[ci]);
+            list[0] = ci as u32;
+            let mut len = 1usize;
+            for (d, c) in cur.iter_mut().enumerate() {
+                let dx = d as i64 - 2;
+                let lo_key = pack(me[0] + dx, me[1] - 2, 0);
+                let hi_key = pack(me[0] + dx, me[1] + 2, 0x1F_FFFF);
+                while *c < ncells && keys[*c] < lo_key {
+                    *c += 1;
+                }
+                let mut t = *c;
+                while t < ncells && keys[t] <= hi_key {
+                    let dz = (keys[t] & 0x1F_FFFF) as i64 - me[2];
+                    // Always written, kept only when taken (no branch on the filter).
+                    list[len] = t as u32;
+                    len += ((dz.abs() <= 2) & (t != ci)) as usize;
+                    t += 1;
+                }
+            }
+            // After itself the list ascends (runs in dx order, each ascending).
+            let fwd = list[1..len].partition_point(|&t| (t as usize) < ci) + 1;
+            self.nbr_fwd.push(self.nbr.len() as u32 + fwd as u32);
+            self.nbr.extend_from_slice(&list[..len]);
+        }
+        self.nbr_start.push(self.nbr.len() as u32);
+    }
+
     /// Input indices of the last run's points in grid order: cells in (x, y, z) order, which is
     /// the same for any permutation of the input (the order inside a cell is not).
     pub fn grid_order(&self) -> &[u32] {
         &self.sorted[..self.n_last]
     }
 
-    /// Cells of the last run in grid order, as ranges of [`grid_order`](Self::grid_order).
+    /// Cells of the last run in grid order, as ranges of [`grid_order`](Self::grid_order), with
+    /// their (biased, non-negative) integer cell coordinates.
     pub fn cell_ranges(&self) -> impl Iterator<Item = (core::ops::Range<usize>, [i32; 3])> + '_ {
-        self.cells.iter().map(|c| (c.start as usize..(c.start + c.len) as usize, [c.key_x, c.key_y, c.key_z]))
+        self.cells.iter().map(|c| {
+            let k = unpack(c.key);
+            (c.start as usize..(c.start + c.len) as usize, [k[0] as i32, k[1] as i32, k[2] as i32])
+        })
     }
 
-    fn cell_coords(&self, q: &[f64; 3]) -> [i64; 3] {
-        [0, 1, 2].map(|k| ((q[k] - self.lo[k]) * self.inv_side).floor() as i64)
+    /// Biased cell coordinates of `q` (as the run computes them), or None when out of range.
+    fn cell_coords(&self, q: &[f64; 3]) -> Option<[i64; 3]> {
+        let v = [q[0] * self.inv_side, q[1] * self.inv_side, q[2] * self.inv_side];
+        if !v.iter().all(|x| x.abs() <= COORD_LIMIT) {
+            return None;
+        }
+        Some(v.map(cell_coord))
     }
 
-    /// Visits the cells whose (x, y, z) cell coordinates lie in `[lo, hi]` (inclusive) and that
-    /// satisfy `keep`, calling `f(cell)`.
+    /// Calls `f(cell)` for the cells whose biased coordinates lie in `[lo, hi]` (inclusive) and
+    /// satisfy `keep`.
     fn visit_box(&self, lo: [i64; 3], hi: [i64; 3], keep: impl Fn(i64, i64, i64) -> bool, mut f: impl FnMut(&Cell)) {
-        let (nx, ny) = (self.nx as i64, self.ny as i64);
-        for x in lo[0].max(0)..=hi[0].min(nx - 1) {
-            for y in lo[1].max(0)..=hi[1].min(ny - 1) {
-                let c = (x * ny + y) as usize;
-                let (s, l) = (self.col_start[c] as usize, self.col_len[c] as usize);
-                for cell in &self.cells[s..s + l] {
-                    let z = cell.key_z as i64;
-                    if z < lo[2] {
+        let (lim_lo, lim_hi) = (1, 2 * BIAS - 2);
+        for x in lo[0].max(lim_lo)..=hi[0].min(lim_hi) {
+            for y in lo[1].max(lim_lo)..=hi[1].min(lim_hi) {
+                for z in lo[2].max(lim_lo)..=hi[2].min(lim_hi) {
+                    if !keep(x, y, z) {
                         continue;
                     }
-                    if z > hi[2] {
-                        break;
-                    }
-                    if keep(x, y, z) {
-                        f(cell);
+                    if let Some(c) = self.lookup(pack(x, y, z)) {
+                        f(&self.cells[c]);
                     }
                 }
             }
@@ -505,13 +627,18 @@ impl Dbscan {
         if self.n_last == 0 {
             return None;
         }
-        let c = self.cell_coords(q);
+        let c = self.cell_coords(q)?;
         let mut best: Option<(u32, f64)> = None;
         for ring in 0..=max_rings {
             let lo = [c[0] - ring, c[1] - ring, c[2] - ring];
             let hi = [c[0] + ring, c[1] + ring, c[2] + ring];
             let shell = |x: i64, y: i64, z: i64| (x - c[0]).abs().max((y - c[1]).abs()).max((z - c[2]).abs()) == ring;
             self.visit_box(lo, hi, shell, |cell| {
+                if let Some(b) = best {
+                    if box_d2(q, &cell.lo, &cell.hi).0 >= b.1 {
+                        return;
+                    }
+                }
                 for j in cell.start as usize..(cell.start + cell.len) as usize {
                     let i = self.sorted[j];
                     if !accept(i) {
@@ -523,9 +650,9 @@ impl Dbscan {
                     }
                 }
             });
-            // Points beyond this ring are at least ring·side away from q.
+            // Points beyond this ring are at least ring·side away from q (less the slack).
             if let Some(b) = best {
-                let reach = ring as f64 * self.side;
+                let reach = (ring as f64 - CELL_SLACK).max(0.0) * self.side;
                 if b.1 <= reach * reach {
                     break;
                 }
@@ -539,12 +666,15 @@ impl Dbscan {
         if self.n_last == 0 {
             return;
         }
-        let cc = self.cell_coords(c);
-        let reach = (r * self.inv_side).ceil() as i64;
+        let Some(cc) = self.cell_coords(c) else { return };
+        let reach = (r * self.inv_side + CELL_SLACK).ceil() as i64;
         let r2 = r * r;
         let lo = [cc[0] - reach, cc[1] - reach, cc[2] - reach];
         let hi = [cc[0] + reach, cc[1] + reach, cc[2] + reach];
         self.visit_box(lo, hi, |_, _, _| true, |cell| {
+            if box_d2(c, &cell.lo, &cell.hi).0 >= r2 {
+                return;
+            }
             for j in cell.start as usize..(cell.start + cell.len) as usize {
                 let p = &self.sorted_xyz[j];
                 if dist2(c, p) < r2 {
@@ -554,115 +684,66 @@ impl Dbscan {
         });
     }
 
-    /// Calls `f(self, neighbour_cell)` over the precomputed neighbour list of `ci` until `f`
-    /// returns true; returns whether it did.
-    #[inline]
-    fn for_each_nbr(&mut self, ci: usize, mut f: impl FnMut(&mut Self, usize) -> bool) -> bool {
-        let (s, e) = (self.nbr_start[ci] as usize, self.nbr_start[ci + 1] as usize);
-        for t in s..e {
-            let nc = self.nbr[t] as usize;
-            if f(self, nc) {
-                return true;
-            }
-        }
-        false
-    }
-
-    /// Calls `f(self, neighbour_cell)` for every non-empty cell within ±2 in x, y, z of `ci`
-    /// (itself included) until `f` returns true; returns whether it did.
-    #[inline]
-    fn for_each_neighbor_cell(&mut self, ci: usize, ny: usize, mut f: impl FnMut(&mut Self, usize) -> bool) -> bool {
-        let cell = self.cells[ci];
-        let (x, y) = (cell.key_x as i64, cell.key_y as i64);
-        let nx_max = self.nx as i64;
-        for dx in -2..=2i64 {
-            let xx = x + dx;
-            if xx < 0 || xx >= nx_max {
-                continue;
-            }
-            for dy in -2..=2i64 {
-                let yy = y + dy;
-                if yy < 0 || yy >= ny as i64 {
-                    continue;
-                }
-                let c = xx as usize * ny + yy as usize;
-                let (s, l) = (self.col_start[c] as usize, self.col_len[c] as usize);
-                for nc in s..s + l {
-                    let dz = self.cells[nc].key_z as i64 - cell.key_z as i64;
-                    if dz < -2 {
-                        continue;
-                    }
-                    if dz > 2 {
-                        break;
-                    }
-                    if f(self, nc) {
-                        return true;
-                    }
-                }
-            }
-        }
-        false
-    }
-
-    /// Bounds of a cell's cube in space.
-    #[inline]
-    fn cell_box(&self, c: &Cell) -> ([f64; 3], [f64; 3]) {
-        let lo = c.corner;
-        (lo, [lo[0] + self.side, lo[1] + self.side, lo[2] + self.side])
-    }
-
-    /// (min, max) squared distance from `p` to the cube of cell `c`.
-    #[inline]
-    fn point_box_d2(&self, p: &[f64; 3], c: &Cell) -> (f64, f64) {
-        let (lo, hi) = self.cell_box(c);
-        let (mut dmin, mut dmax) = (0.0, 0.0);
-        for k in 0..3 {
-            let below = lo[k] - p[k];
-            let above = p[k] - hi[k];
-            let out = below.max(above).max(0.0);
-            dmin += out * out;
-            let far = (p[k] - lo[k]).abs().max((hi[k] - p[k]).abs());
-            dmax += far * far;
-        }
-        (dmin, dmax)
-    }
-
     /// Whether some core point of cell `a` is within eps of some core point of cell `b`.
     fn cells_touch(&self, a: usize, b: usize, eps2: f64) -> bool {
-        let (ca, cb) = (self.cells[a], self.cells[b]);
-        let ((alo, ahi), (blo, bhi)) = (self.cell_box(&ca), self.cell_box(&cb));
-        let (mut dmin, mut dmax) = (0.0, 0.0);
-        for k in 0..3 {
-            let gap = (blo[k] - ahi[k]).max(alo[k] - bhi[k]).max(0.0);
-            dmin += gap * gap;
-            let far = (bhi[k] - alo[k]).abs().max((ahi[k] - blo[k]).abs());
-            dmax += far * far;
-        }
+        let (ba, bb) = (self.core_box[a], self.core_box[b]);
+        let (dmin, dmax) = box_box_d2(&ba.lo, &ba.hi, &bb.lo, &bb.hi);
         if dmin > eps2 * (1.0 + 1e-9) {
             return false;
         }
         if dmax <= eps2 * (1.0 - 1e-9) {
-            // Every pair is within eps, and both cells hold core points.
+            // Every pair of core points is within eps, and both cells hold some.
             return true;
         }
+        let (ca, cb) = (self.cells[a], self.cells[b]);
+        let (a_all, b_all) = (self.core_count[a] == ca.len, self.core_count[b] == cb.len);
         for i in ca.start as usize..(ca.start + ca.len) as usize {
-            if !self.sorted_core[i] {
+            if !a_all && !self.sorted_core[i] {
                 continue;
             }
             let p = &self.sorted_xyz[i];
-            // Points of `a` out of reach of the whole of `b` need no pair tests.
-            if self.point_box_d2(p, &cb).0 > eps2 * (1.0 + 1e-9) {
+            // Points of `a` out of reach of all of `b`'s core points need no pair tests.
+            let (pmin, pmax) = box_d2(p, &bb.lo, &bb.hi);
+            if pmin > eps2 * (1.0 + 1e-9) {
                 continue;
             }
+            if pmax <= eps2 * (1.0 - 1e-9) {
+                return true;
+            }
             for j in cb.start as usize..(cb.start + cb.len) as usize {
-                if self.sorted_core[j] && dist2(p, &self.sorted_xyz[j]) <= eps2 {
+                if (b_all || self.sorted_core[j]) && dist2(p, &self.sorted_xyz[j]) <= eps2 {
                     return true;
                 }
             }
         }
         false
     }
+}
 
+/// (min, max) squared distance between points of box a and box b.
+#[inline(always)]
+fn box_box_d2(alo: &[f64; 3], ahi: &[f64; 3], blo: &[f64; 3], bhi: &[f64; 3]) -> (f64, f64) {
+    let (mut dmin, mut dmax) = (0.0, 0.0);
+    for k in 0..3 {
+        let gap = (blo[k] - ahi[k]).max(alo[k] - bhi[k]).max(0.0);
+        dmin += gap * gap;
+        let far = (bhi[k] - alo[k]).abs().max((ahi[k] - blo[k]).abs());
+        dmax += far * far;
+    }
+    (dmin, dmax)
+}
+
+/// (min, max) squared distance from `p` to the box [lo, hi].
+#[inline(always)]
+fn box_d2(p: &[f64; 3], lo: &[f64; 3], hi: &[f64; 3]) -> (f64, f64) {
+    let (mut dmin, mut dmax) = (0.0, 0.0);
+    for k in 0..3 {
+        let out = (lo[k] - p[k]).max(p[k] - hi[k]).max(0.0);
+        dmin += out * out;
+        let far = (p[k] - lo[k]).abs().max((hi[k] - p[k]).abs());
+        dmax += far * far;
+    }
+    (dmin, dmax)
 }
 
 #[inline(always)]
@@ -765,7 +846,7 @@ mod tests {
 
     #[test]
     fn matches_brute_force_reference_on_random_clouds() {
-        let mut db = Dbscan::new(4000, 1 << 20);
+        let mut db = Dbscan::new(4000);
         for seed in 0..6 {
             let pts = lcg_cloud(1500, seed, 0.4);
             for (eps, ms) in [(0.01, 5), (0.015, 10), (0.03, 4), (0.005, 2)] {
@@ -782,7 +863,7 @@ mod tests {
 
     #[test]
     fn edge_cases() {
-        let mut db = Dbscan::new(100, 1 << 16);
+        let mut db = Dbscan::new(100);
         let (mut l, mut c) = (vec![0; 100], vec![false; 100]);
         assert_eq!(db.run(&[], 0.1, 3, &mut l, &mut c).unwrap().clusters, 0);
         assert_eq!(db.run(&[[0.0; 3]], 0.0, 3, &mut l, &mut c), Err(DbscanError::BadEps(0.0)));
@@ -801,16 +882,20 @@ mod tests {
         let two = [[0.0f32; 3], [1.0, 0.0, 0.0]];
         let s = db.run(&two, 0.5, 1, &mut l, &mut c).unwrap();
         assert_eq!((s.clusters, s.core), (2, 2));
-        // Too fine a grid over too large an extent is refused, not allocated.
-        let far = [[0.0f32; 3], [1000.0, 1000.0, 0.0]];
-        assert!(matches!(db.run(&far, 0.01, 2, &mut l, &mut c), Err(DbscanError::TooManyColumns { .. })));
+        // A wide extent costs nothing (only occupied cells exist)...
+        let wide = [[0.0f32; 3], [1000.0, -1000.0, 0.0], [1000.0, -1000.0, 0.001]];
+        let s = db.run(&wide, 0.01, 2, &mut l, &mut c).unwrap();
+        assert_eq!((s.clusters, s.core, s.noise), (1, 2, 1));
+        // ... but coordinates beyond the grid's range at this eps are refused, not wrapped.
+        let far = [[0.0f32; 3], [1.0e5, 0.0, 0.0]];
+        assert_eq!(db.run(&far, 0.01, 2, &mut l, &mut c), Err(DbscanError::OutOfRange { index: 1 }));
     }
 
     #[test]
     fn tall_columns_sort_correctly() {
         // A vertical line of points: one (x, y) column spanning hundreds of cells in z.
         let pts: Vec<[f32; 3]> = (0..600).map(|i| [0.0, 0.0, ((i * 7919) % 600) as f32 * 0.002]).collect();
-        let mut db = Dbscan::new(1000, 1 << 16);
+        let mut db = Dbscan::new(1000);
         let (mut l, mut c) = (vec![0; 600], vec![false; 600]);
         db.run(&pts, 0.005, 3, &mut l, &mut c).unwrap();
         let (rc, rl) = reference(&pts, 0.005, 3);
@@ -822,7 +907,7 @@ mod tests {
     fn exactly_eps_apart_is_a_neighbour() {
         // 0.5 and 0.25 are exact in binary: the distance equals eps exactly.
         let pts = [[0.0f32, 0.0, 0.0], [0.5, 0.0, 0.0], [0.25, 0.0, 0.0]];
-        let mut db = Dbscan::new(10, 1 << 10);
+        let mut db = Dbscan::new(10);
         let (mut l, mut c) = (vec![0; 3], vec![false; 3]);
         db.run(&pts, 0.25, 2, &mut l, &mut c).unwrap();
         assert_eq!(c, vec![true, true, true]);

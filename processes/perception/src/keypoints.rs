@@ -9,7 +9,7 @@
 //! direction) and σ2/σ1 as confidence; gripper yaw puts the jaws across the rope.
 
 use crate::dbscan::{Dbscan, DbscanError, DbscanSummary, NOISE};
-use crate::kmeans::KMeans;
+use crate::kmeans::{Group, KMeans};
 use nalgebra::{Matrix3, SymmetricEigen};
 use shared_types::KEYPOINT_CAPACITY;
 use thiserror::Error;
@@ -151,6 +151,9 @@ pub struct RopeClusterer {
     order: Vec<(u32, i32)>,
     cluster_pts: Vec<[f64; 3]>,
     cluster_starts: Vec<(i32, u32, u32)>,
+    /// Per cluster point, its DBSCAN cell (grid order), and the per-cell groups they form.
+    cluster_cell: Vec<u32>,
+    groups: Vec<Group>,
     slot_of: Vec<i32>,
     cell_acc: Vec<(i32, [f64; 3], f64, u64)>,
     coreset: Vec<[f64; 3]>,
@@ -167,7 +170,7 @@ pub struct RopeClusterer {
 impl RopeClusterer {
     pub fn new(capacity: usize) -> RopeClusterer {
         RopeClusterer {
-            dbscan: Dbscan::new(capacity, 1 << 22),
+            dbscan: Dbscan::new(capacity),
             kmeans: KMeans::new(capacity, KEYPOINT_CAPACITY),
             labels: vec![NOISE; capacity],
             core: vec![false; capacity],
@@ -175,6 +178,8 @@ impl RopeClusterer {
             order: Vec::with_capacity(capacity),
             cluster_pts: Vec::with_capacity(capacity),
             cluster_starts: Vec::with_capacity(capacity),
+            cluster_cell: Vec::with_capacity(capacity),
+            groups: Vec::with_capacity(capacity),
             slot_of: Vec::with_capacity(capacity),
             cell_acc: Vec::with_capacity(capacity),
             coreset: Vec::with_capacity(capacity),
@@ -365,21 +370,47 @@ impl RopeClusterer {
         self.coreset_w.resize(ctotal, 0.0);
         self.coreset_key.clear();
         self.coreset_key.resize(ctotal, 0);
+        self.cluster_cell.clear();
+        self.cluster_cell.resize(total, 0);
         let mut fill = start;
-        for &i in self.dbscan.grid_order() {
-            let l = self.labels[i as usize];
-            if l == NOISE {
-                continue;
+        {
+            let grid = self.dbscan.grid_order();
+            for (cell, (range, _)) in self.dbscan.cell_ranges().enumerate() {
+                for &i in &grid[range] {
+                    let l = self.labels[i as usize];
+                    if l == NOISE {
+                        continue;
+                    }
+                    let slot = self.slot_of[l as usize];
+                    if slot < 0 {
+                        continue;
+                    }
+                    let q = cloud[i as usize];
+                    let at = fill[slot as usize] as usize;
+                    self.cluster_pts[at] = [q[0] as f64, q[1] as f64, q[2] as f64];
+                    self.cluster_cell[at] = cell as u32;
+                    fill[slot as usize] += 1;
+                }
             }
-            let slot = self.slot_of[l as usize];
-            if slot < 0 {
-                continue;
-            }
-            let q = cloud[i as usize];
-            let at = fill[slot as usize] as usize;
-            self.cluster_pts[at] = [q[0] as f64, q[1] as f64, q[2] as f64];
-            fill[slot as usize] += 1;
         }
+        // Groups for the final Lloyd on the points: each cell's points of a cluster (contiguous).
+        self.groups.clear();
+        let mut gstart = [0u32; KEYPOINT_CAPACITY + 1];
+        for j in 0..kept {
+            gstart[j] = self.groups.len() as u32;
+            let (s0, s1) = (start[j] as usize, start[j + 1] as usize);
+            let mut t = s0;
+            while t < s1 {
+                let c = self.cluster_cell[t];
+                let mut e = t + 1;
+                while e < s1 && self.cluster_cell[e] == c {
+                    e += 1;
+                }
+                self.groups.push(Group::of(&self.cluster_pts[s0..s1], t - s0, e - t));
+                t = e;
+            }
+        }
+        gstart[kept] = self.groups.len() as u32;
         let mut cfill = cstart;
         for e in &self.cell_acc {
             let at = cfill[e.0 as usize] as usize;
@@ -463,7 +494,8 @@ impl RopeClusterer {
                     self.centers[..k].copy_from_slice(&self.trial[..k]);
                 }
             }
-            let r = self.kmeans.refine(pts, k, p.kmeans_max_iter, &mut self.centers[..k]);
+            let groups = &self.groups[gstart[j] as usize..gstart[j + 1] as usize];
+            let r = self.kmeans.refine_grouped(pts, groups, k, p.kmeans_max_iter, &mut self.centers[..k]);
             iterations += r.iterations;
             for c in 0..k {
                 out.position[kp] = self.centers[c];

@@ -16,8 +16,42 @@ pub struct KMeansResult {
     pub converged: bool,
 }
 
+/// A run of points, contiguous in the point slice (one DBSCAN cell's points of one cluster), with
+/// its mean, the largest distance of any of its points from the mean, and Σ‖p − mean‖².
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Group {
+    pub start: u32,
+    pub len: u32,
+    pub mean: [f64; 3],
+    pub radius: f64,
+    pub scatter: f64,
+}
+
+impl Group {
+    pub fn of(pts: &[[f64; 3]], start: usize, len: usize) -> Group {
+        let g = &pts[start..start + len];
+        let mut m = [0.0; 3];
+        for p in g {
+            add(&mut m, p, 1.0);
+        }
+        let m = m.map(|v| v / len as f64);
+        let (mut r2, mut scatter) = (0.0f64, 0.0);
+        for p in g {
+            let d = d2(p, &m);
+            r2 = r2.max(d);
+            scatter += d;
+        }
+        Group { start: start as u32, len: len as u32, mean: m, radius: r2.sqrt(), scatter }
+    }
+}
+
 pub struct KMeans {
     capacity: usize,
+    // Per group (refine_grouped): whole-group assignment and bounds, or split into points.
+    g_assign: Vec<u32>,
+    g_upper: Vec<f64>,
+    g_lower: Vec<f64>,
+    g_mixed: Vec<bool>,
     max_k: usize,
     assign: Vec<u32>,
     upper: Vec<f64>,
@@ -45,6 +79,10 @@ impl KMeans {
         KMeans {
             capacity,
             max_k,
+            g_assign: vec![0; capacity],
+            g_upper: vec![0.0; capacity],
+            g_lower: vec![0.0; capacity],
+            g_mixed: vec![false; capacity],
             assign: vec![0; capacity],
             upper: vec![0.0; capacity],
             lower: vec![0.0; capacity],
@@ -162,6 +200,232 @@ impl KMeans {
         r
     }
 
+    /// Lloyd's iterations from the given centres on unit-weight points, the same iterations as
+    /// [`refine`](Self::refine) (Hamerly's bounds), but kept per group while a group's points
+    /// provably share their nearest centre: from its mean and radius r, a group is within d₁ + r
+    /// of its centre and at least d₂ − r from every other, so while upper < lower it moves whole
+    /// and its bounds are one pair; a group that can no longer be proven whole is split into its
+    /// points for good. `groups` cover `pts` (disjoint ranges).
+    pub fn refine_grouped(
+        &mut self,
+        pts: &[[f64; 3]],
+        groups: &[Group],
+        k: usize,
+        max_iter: usize,
+        centers: &mut [[f64; 3]],
+    ) -> KMeansResult {
+        let n = pts.len();
+        let ng = groups.len();
+        assert!(n <= self.capacity && ng <= self.capacity && k <= self.max_k && n >= k, "k-means sized too small");
+        self.ones[..n].fill(1.0);
+        let tol = TOL * mean_variance(pts, &self.ones[..n]);
+        // Group bounds, loosened for rounding.
+        let bounds = |g: &Group, d1: f64, d2nd: f64| {
+            let r = g.radius * (1.0 + 1e-9) + 1e-12;
+            (d1 + r, d2nd - r)
+        };
+        self.sums[..k].fill([0.0; 3]);
+        self.counts[..k].fill(0.0);
+        for (gi, g) in groups.iter().enumerate() {
+            let range = g.start as usize..(g.start + g.len) as usize;
+            let (a, d1, d2nd) = nearest_two(&g.mean, &centers[..k]);
+            let (u, l) = bounds(g, d1, d2nd);
+            if u < l {
+                self.g_mixed[gi] = false;
+                self.g_assign[gi] = a as u32;
+                self.g_upper[gi] = u;
+                self.g_lower[gi] = l;
+                self.assign[range].fill(a as u32);
+                add(&mut self.sums[a], &g.mean, g.len as f64);
+                self.counts[a] += g.len as f64;
+            } else {
+                self.g_mixed[gi] = true;
+                for i in range {
+                    let p = &pts[i];
+                    let (a, u, l) = nearest_two(p, &centers[..k]);
+                    self.assign[i] = a as u32;
+                    self.upper[i] = u;
+                    self.lower[i] = l;
+                    add(&mut self.sums[a], p, 1.0);
+                    self.counts[a] += 1.0;
+                }
+            }
+        }
+
+        let mut iterations = 0;
+        let mut converged = false;
+        while iterations < max_iter {
+            iterations += 1;
+            for j in 0..k {
+                let c = self.counts[j];
+                self.new_centers[j] = if c > 0.0 {
+                    let s = self.sums[j];
+                    [s[0] / c, s[1] / c, s[2] / c]
+                } else {
+                    centers[j]
+                };
+            }
+            if self.counts[..k].iter().any(|&c| c <= 0.0) {
+                // An emptied centre (rare): back to per-point bounds everywhere, then relocate
+                // as the plain path does (the worst-served point).
+                for (gi, g) in groups.iter().enumerate() {
+                    if !self.g_mixed[gi] {
+                        self.g_mixed[gi] = true;
+                        let range = g.start as usize..(g.start + g.len) as usize;
+                        self.upper[range.clone()].fill(self.g_upper[gi]);
+                        self.lower[range].fill(self.g_lower[gi]);
+                    }
+                }
+                for j in 0..k {
+                    if self.counts[j] <= 0.0 {
+                        let (far, _) = self.upper[..n]
+                            .iter()
+                            .enumerate()
+                            .fold((0, -1.0), |b, (i, &u)| if u > b.1 { (i, u) } else { b });
+                        let p = pts[far];
+                        let old = self.assign[far] as usize;
+                        self.move_point(old, j, &p, 1.0);
+                        self.assign[far] = j as u32;
+                        self.new_centers[j] = p;
+                        self.upper[far] = 0.0;
+                        self.lower[far] = 0.0;
+                    }
+                }
+            }
+            let mut max_move = 0.0f64;
+            let (mut arg_max, mut second_move) = (0, 0.0f64);
+            let mut shift2 = 0.0;
+            for j in 0..k {
+                let m2 = d2(&centers[j], &self.new_centers[j]);
+                shift2 += m2;
+                let m = m2.sqrt();
+                self.moved[j] = m;
+                if m > max_move {
+                    second_move = max_move;
+                    max_move = m;
+                    arg_max = j;
+                } else if m > second_move {
+                    second_move = m;
+                }
+                centers[j] = self.new_centers[j];
+            }
+            if shift2 <= tol {
+                converged = true;
+                break;
+            }
+            for j in 0..k {
+                let mut m = f64::INFINITY;
+                for jj in 0..k {
+                    if jj != j {
+                        m = m.min(d2(&centers[j], &centers[jj]));
+                    }
+                }
+                self.half_sep[j] = if k > 1 { 0.5 * m.sqrt() } else { f64::INFINITY };
+            }
+            let mut changed = 0;
+            for (gi, g) in groups.iter().enumerate() {
+                let range = g.start as usize..(g.start + g.len) as usize;
+                if !self.g_mixed[gi] {
+                    let a = self.g_assign[gi] as usize;
+                    self.g_upper[gi] += self.moved[a];
+                    self.g_lower[gi] -= if a == arg_max { second_move } else { max_move };
+                    let bound = self.half_sep[a].max(self.g_lower[gi]);
+                    if self.g_upper[gi] <= bound {
+                        continue;
+                    }
+                    let (tight, _) = bounds(g, d2(&g.mean, &centers[a]).sqrt(), 0.0);
+                    self.g_upper[gi] = tight;
+                    if tight <= bound {
+                        continue;
+                    }
+                    let (b, d1, d2nd) = nearest_two(&g.mean, &centers[..k]);
+                    let (u, l) = bounds(g, d1, d2nd);
+                    if u < l {
+                        if b != a {
+                            let sum = g.mean.map(|m| m * g.len as f64);
+                            add(&mut self.sums[a], &sum, -1.0);
+                            self.counts[a] -= g.len as f64;
+                            add(&mut self.sums[b], &sum, 1.0);
+                            self.counts[b] += g.len as f64;
+                            self.assign[range].fill(b as u32);
+                            self.g_assign[gi] = b as u32;
+                            changed += g.len as usize;
+                        }
+                        self.g_upper[gi] = u;
+                        self.g_lower[gi] = l;
+                        continue;
+                    }
+                    // No longer provably whole: its points from here on.
+                    self.g_mixed[gi] = true;
+                    for i in range {
+                        let p = pts[i];
+                        let (b, u, l) = nearest_two(&p, &centers[..k]);
+                        self.upper[i] = u;
+                        self.lower[i] = l;
+                        if b != a {
+                            self.move_point(a, b, &p, 1.0);
+                            self.assign[i] = b as u32;
+                            changed += 1;
+                        }
+                    }
+                    continue;
+                }
+                for i in range {
+                    let a = self.assign[i] as usize;
+                    self.upper[i] += self.moved[a];
+                    self.lower[i] -= if a == arg_max { second_move } else { max_move };
+                    let bound = self.half_sep[a].max(self.lower[i]);
+                    if self.upper[i] <= bound {
+                        continue;
+                    }
+                    let p = pts[i];
+                    self.upper[i] = d2(&p, &centers[a]).sqrt();
+                    if self.upper[i] <= bound {
+                        continue;
+                    }
+                    let (b, u, l) = nearest_two(&p, &centers[..k]);
+                    self.upper[i] = u;
+                    self.lower[i] = l;
+                    if b != a {
+                        self.move_point(a, b, &p, 1.0);
+                        self.assign[i] = b as u32;
+                        changed += 1;
+                    }
+                }
+            }
+            if changed == 0 {
+                converged = true;
+                break;
+            }
+        }
+        // Final centres: the means of the final assignment, summed afresh (no drift from the
+        // incremental group moves); inertia per group where it is whole.
+        self.sums[..k].fill([0.0; 3]);
+        self.counts[..k].fill(0.0);
+        for (i, p) in pts.iter().enumerate() {
+            let a = self.assign[i] as usize;
+            add(&mut self.sums[a], p, 1.0);
+            self.counts[a] += 1.0;
+        }
+        for j in 0..k {
+            if self.counts[j] > 0.0 {
+                let (s, c) = (self.sums[j], self.counts[j]);
+                centers[j] = [s[0] / c, s[1] / c, s[2] / c];
+            }
+        }
+        let mut inertia = 0.0;
+        for (gi, g) in groups.iter().enumerate() {
+            if !self.g_mixed[gi] {
+                inertia += g.scatter + g.len as f64 * d2(&g.mean, &centers[self.g_assign[gi] as usize]);
+            } else {
+                for i in g.start as usize..(g.start + g.len) as usize {
+                    inertia += d2(&pts[i], &centers[self.assign[i] as usize]);
+                }
+            }
+        }
+        KMeansResult { inertia, iterations, converged }
+    }
+
     /// Lloyd's iterations from the given centres on weighted points.
     pub fn refine_weighted(
         &mut self,
@@ -191,7 +455,6 @@ impl KMeans {
             add(&mut self.sums[a], p, w[i]);
             self.counts[a] += w[i];
         }
-
         let mut iterations = 0;
         let mut converged = false;
         while iterations < max_iter {
@@ -448,6 +711,42 @@ mod tests {
             km.seed(&pts, &ones, k, &mut rng, &mut seeds);
             let ref_inertia = plain_lloyd(&pts, &mut seeds, 300);
             assert!((r.inertia - ref_inertia).abs() <= 1e-9 * ref_inertia.max(1e-12), "k {k}: {} vs {ref_inertia}", r.inertia);
+        }
+    }
+
+    #[test]
+    fn grouped_refine_equals_point_refine() {
+        // Points ordered by 1 cm cells, groups = cells: the grouped Lloyd must follow exactly the
+        // same assignments as the per-point one.
+        let mut pts = cloud(4000, 3);
+        let cell = |p: &[f64; 3]| [0, 1, 2].map(|k| (p[k] / 0.01).floor() as i64);
+        pts.sort_by_key(|p| cell(p));
+        let mut groups = Vec::new();
+        let mut t = 0;
+        while t < pts.len() {
+            let mut e = t + 1;
+            while e < pts.len() && cell(&pts[e]) == cell(&pts[t]) {
+                e += 1;
+            }
+            groups.push(Group::of(&pts, t, e - t));
+            t = e;
+        }
+        assert!(groups.len() > 100 && groups.len() < 2000);
+        let mut km = KMeans::new(4000, 32);
+        for k in [1, 3, 20] {
+            let mut start = vec![[0.0; 3]; k];
+            km.run(&pts[..400], k, 5, 2, &mut start); // a rough start
+            let (mut a, mut b) = (start.clone(), start.clone());
+            let ra = km.refine(&pts, k, 300, &mut a);
+            let assign_a = km.assignment(pts.len()).to_vec();
+            let rb = km.refine_grouped(&pts, &groups, k, 300, &mut b);
+            assert!(ra.converged && rb.converged, "k {k}");
+            let differ = assign_a.iter().zip(km.assignment(pts.len())).filter(|(x, y)| x != y).count();
+            assert_eq!(differ, 0, "k {k}: assignments differ");
+            for (x, y) in a.iter().zip(&b) {
+                assert!(d2(x, y) < 1e-24, "k {k}: centres {x:?} vs {y:?}");
+            }
+            assert!((ra.inertia - rb.inertia).abs() <= 1e-9 * ra.inertia.max(1e-12), "k {k}: {} vs {}", ra.inertia, rb.inertia);
         }
     }
 
