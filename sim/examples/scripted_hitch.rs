@@ -2,8 +2,10 @@
 //! usage: cargo run --release -p hitch_sim --example scripted_hitch -- SEED OUT.npy [end-over|tuck-skipped|three-quarter]
 //! Then the pull test. Environment: SHOW=1 prints the rope in pole coordinates after each action;
 //! NOPULL=1 skips the pull test; CROSSED=1 uses the crossed initial stratum; HOLE=m, DRESS=m,
-//! FIRST=arc,rho,alpha_deg, PULL_ALPHA_DEG, PULL_DIST override the world's hole height and the
-//! plan's / pull test's parameters (for calibration).
+//! FIRST=arc,rho,alpha_deg, PULL_ALPHA_DEG (turn load), PULL_OFF (standing-part grasp offset),
+//! TABLE_MU (pull-test table friction; negative keeps it), PULL_DIST override the world's hole
+//! height and the plan's / pull test's parameters (for calibration); TURN=arc1,deg1,arc2,deg2
+//! and THROUGH=lag_m switch on the experimental turn-first lay and pull-through dress.
 use hitch_sim::scripted::{ExecParams, Executor, HalfHitchPlan};
 use hitch_sim::world::World;
 use rt_config::SimConfig;
@@ -25,6 +27,15 @@ fn main() {
         let v: Vec<f64> = d.split(',').map(|x| x.parse().unwrap()).collect();
         plan.standing_m = v[0];
         plan.first_place = (v[1], v[2].to_radians());
+    }
+    if let Some(d) = std::env::var("TURN").ok() {
+        // TURN=arc1,alpha1_deg,arc2,alpha2_deg
+        let v: Vec<f64> = d.split(',').map(|x| x.parse().unwrap()).collect();
+        plan.lay_turn = Some([(v[0], v[1].to_radians()), (v[2], v[3].to_radians())]);
+    }
+    if let Some(l) = std::env::var("THROUGH").ok().and_then(|v| v.parse().ok()) {
+        // THROUGH=lag_m: pull the end through until the grasp lags this much
+        plan.pull_through_lag_m = Some(l);
     }
     if let Some(d) = std::env::var("DRESS").ok().and_then(|v| v.parse().ok()) {
         plan.dress_m = d;
@@ -68,6 +79,7 @@ fn main() {
         })
         .expect("execute");
     let (n, held) = (out.actions, out.all_held);
+    eprintln!("pulled through {:.3} m", out.pulled_through_m);
     let mut cl = Vec::new();
     w.centreline(&mut cl);
     let flat: Vec<f32> = cl.iter().flat_map(|p| p.iter().map(|&v| v as f32)).collect();
@@ -103,7 +115,18 @@ fn main() {
         let env = |k: &str, d: f64| std::env::var(k).ok().and_then(|v| v.parse().ok()).unwrap_or(d);
         let def = hitch_sim::hitch_test::PullTest::default();
         let p = hitch_sim::hitch_test::PullTest {
-            grasp_alpha_rad: env("PULL_ALPHA_DEG", def.grasp_alpha_rad.to_degrees()).to_radians(),
+            load: match std::env::var("PULL_ALPHA_DEG").ok().and_then(|v| v.parse::<f64>().ok()) {
+                Some(a) => hitch_sim::hitch_test::Load::Turn { alpha_rad: a.to_radians() },
+                None => match std::env::var("PULL_OFF").ok().and_then(|v| v.parse().ok()) {
+                    Some(off_m) => hitch_sim::hitch_test::Load::StandingPart { off_m },
+                    None => def.load,
+                },
+            },
+            table_friction: match std::env::var("TABLE_MU").ok().and_then(|v| v.parse::<f64>().ok()) {
+                Some(m) if m < 0.0 => None,
+                Some(m) => Some(m),
+                None => def.table_friction,
+            },
             distance_m: env("PULL_DIST", def.distance_m),
             ..def
         };

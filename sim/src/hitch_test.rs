@@ -1,16 +1,18 @@
 //! "Formed" and "holds" for a tie on the [`World`] (`../shared/docs/hitch.md`): the checker's
 //! diagram test on the ground-truth centreline, and a pull test.
 //!
-//! **Pull test.** The load a half hitch here has to take is on its turn: the rope is anchored in
-//! the hole, so pulling the turn away from the pole either tightens the turn onto the pole with
-//! the end held in the nip (holds), or slides the rope round the pole and drags the end out
-//! (does not hold). The test grasps the turn on the far side of the pole (the rope point half a
-//! turn round from the exit), pulls it radially away at `speed_m_s` for `distance_m` — the
-//! grasp's force limit (the weld slips at 12 mm lag) bounds the force — holds it `hold_s`,
-//! releases and lets the rope settle. It passes when, under load and after release, the diagram
-//! is still a half hitch, the winding changed less than `max_winding_change` turns, the working
-//! end moved at most `max_end_move_m` relative to the pole, and the rope went taut (the grasp
-//! lagged its handle by `min_taut_lag_m` or slipped) rather than sliding freely.
+//! **Pull test** (`../shared/docs/hitch.md`). The rope's root is anchored in the hole, so the
+//! load goes in where the standing part enters the turn ([`Load::StandingPart`], the default):
+//! the rope is grasped a few cm before it first touches the pole and pulled away from the turn
+//! along it at `speed_m_s` for `distance_m` — the grasp's force limit (the weld slips at 12 mm
+//! lag) bounds the force — held `hold_s`, released, and the rope settles. Rope–table friction
+//! is lowered for the test (`table_friction`, restored after) so the table cannot hold the knot.
+//! The turn either tightens onto the pole with the end held in the nip (holds), or slides round
+//! and drags the end out (does not hold). [`Load::Turn`] pulls the turn radially instead. It
+//! passes when, under load and after release, the diagram is still a half hitch, the winding
+//! changed less than `max_winding_change` turns, the working end moved at most
+//! `max_end_move_m` relative to the pole, and the rope went taut (the grasp lagged its handle
+//! by `min_taut_lag_m` or slipped) rather than sliding freely.
 
 use crate::scripted::{down, polar_centreline, Executor, PoleFrame};
 use crate::world::{GraspState, World, WorldError};
@@ -25,10 +27,21 @@ pub fn diagram(w: &World) -> DiagramReport {
     check_diagram(&cl, &pole, w.rope().diameter_m, &CheckParams::default()).expect("a world centreline is a valid checker input")
 }
 
+/// Where the load goes in.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Load {
+    /// The turn, grasped this far round from the exit (rad, wrap sense), pulled radially.
+    Turn { alpha_rad: f64 },
+    /// The standing part where it enters the turn: grasped `off_m` out from the pole surface
+    /// before the rope first touches the pole, pulled away from the turn along it.
+    StandingPart { off_m: f64 },
+}
+
 #[derive(Debug, Clone, Copy)]
 pub struct PullTest {
-    /// Where round the turn the rope is grasped, rad from the exit in the wrap sense.
-    pub grasp_alpha_rad: f64,
+    pub load: Load,
+    /// Rope–table friction during the test (restored after); None keeps it.
+    pub table_friction: Option<f64>,
     pub distance_m: f64,
     pub speed_m_s: f64,
     pub hold_s: f64,
@@ -41,7 +54,8 @@ pub struct PullTest {
 impl Default for PullTest {
     fn default() -> Self {
         PullTest {
-            grasp_alpha_rad: std::f64::consts::PI,
+            load: Load::StandingPart { off_m: 0.03 },
+            table_friction: Some(0.05),
             distance_m: 0.06,
             speed_m_s: 0.02,
             hold_s: 2.0,
@@ -85,16 +99,42 @@ pub fn pull_test(w: &mut World, ex: &mut Executor, f: &PoleFrame, p: &PullTest) 
     let end0 = end_xy(w);
     let d = w.rope().diameter_m;
     let pc = polar_centreline(w, f);
-    // The grasp: the rope's vertex nearest the wanted angle round the turn (unwrapped, so the
-    // standing part near α = 0 is never taken), then the middle of the segment after it.
-    let k = (0..w.rope().segments).min_by(|&a, &b| (pc[a].1 - p.grasp_alpha_rad).abs().total_cmp(&(pc[b].1 - p.grasp_alpha_rad).abs())).unwrap_or(0);
-    let (a, b) = w.segment_ends(k);
-    let g = nalgebra::center(&a, &b);
-    let c = f.centre;
-    let (dx, dy) = (g.x - c[0], g.y - c[1]);
-    let n = dx.hypot(dy).max(1e-9);
-    let (ux, uy) = (dx / n, dy / n);
+    let n_seg = w.rope().segments;
+    let lay = *w.layout();
+    let mid = |k: usize| {
+        let (a, b) = w.segment_ends(k);
+        nalgebra::center(&a, &b)
+    };
+    let (g, (ux, uy)) = match p.load {
+        Load::Turn { alpha_rad } => {
+            // The rope's vertex nearest the wanted angle round the turn (unwrapped, so the
+            // standing part near α = 0 is never taken), then the middle of the segment after it.
+            let k = (0..n_seg).min_by(|&a, &b| (pc[a].1 - alpha_rad).abs().total_cmp(&(pc[b].1 - alpha_rad).abs())).unwrap_or(0);
+            let g = mid(k);
+            let (dx, dy) = (g.x - f.centre[0], g.y - f.centre[1]);
+            let n = dx.hypot(dy).max(1e-9);
+            (g, (dx / n, dy / n))
+        }
+        Load::StandingPart { off_m } => {
+            // The turn's entry: the first vertex past the hole leg (α > 30°) on the pole.
+            let touch = lay.pole_radius_m + d;
+            let entry = (3..pc.len()).find(|&k| pc[k].0 < touch && pc[k].1 > 30f64.to_radians()).unwrap_or(n_seg / 2);
+            // Back along the standing part to `off_m` out from the pole surface.
+            let mut k = entry.min(n_seg - 1);
+            while k > 2 && pc[k].0 < lay.pole_radius_m + off_m {
+                k -= 1;
+            }
+            let g = mid(k);
+            let e = mid(entry.min(n_seg - 1));
+            let (dx, dy) = (g.x - e.x, g.y - e.y);
+            let n = dx.hypot(dy).max(1e-9);
+            (g, (dx / n, dy / n))
+        }
+    };
     let yaw = ex.tcp.rotation.euler_angles().2;
+    if p.table_friction.is_some() {
+        w.set_test_table_friction(p.table_friction);
+    }
     let hover = ex.params.hover_z_m;
     let saved = ex.params.speed_m_s;
     let t = ex.tcp.translation.vector;
@@ -140,6 +180,7 @@ pub fn pull_test(w: &mut World, ex: &mut Executor, f: &PoleFrame, p: &PullTest) 
     ex.params.speed_m_s = saved;
     ex.wait(w, p.settle_s, false)?;
     track(w, &mut end_move);
+    w.set_test_table_friction(None);
     let after = diagram(w);
     let min_seg = ex.monitor.min_segment_distance_m;
     let mut reasons = Vec::new();

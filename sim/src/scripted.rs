@@ -142,6 +142,43 @@ impl Executor {
     }
 }
 
+impl Executor {
+    /// Picks the rope at `pick_arc_m` and drags it along the table in the horizontal direction
+    /// `dir` until the grasp lags its handle by `lag_m` (the rope has gone taut behind it: the
+    /// pull is force-limited well inside the grasp's slip limit) or `max_m`; then lays it down
+    /// and lets go. Returns (held all the way, distance pulled).
+    pub fn pull_until_taut(&mut self, w: &mut World, pick_arc_m: f64, dir: [f64; 2], max_m: f64, lag_m: f64) -> Result<(bool, f64), WorldError> {
+        let seg_m = w.rope().segment_m();
+        let k = ((pick_arc_m / seg_m).floor() as usize).min(w.rope().segments - 1);
+        let (p0, p1) = w.segment_ends(k);
+        let pick: Point3<f64> = nalgebra::center(&p0, &p1);
+        let yaw = self.tcp.rotation.euler_angles().2;
+        let hover = self.params.hover_z_m;
+        self.move_to(w, &down(self.tcp.translation.x, self.tcp.translation.y, hover, yaw), false)?;
+        self.move_to(w, &down(pick.x, pick.y, hover, yaw), false)?;
+        self.move_to(w, &down(pick.x, pick.y, pick.z, yaw), false)?;
+        self.step(w, true)?;
+        let held_at_start = matches!(w.grasp(), crate::world::GraspState::Holding { .. });
+        let slips_before = w.slips;
+        let n = dir[0].hypot(dir[1]).max(1e-12);
+        let (ux, uy) = (dir[0] / n, dir[1] / n);
+        let ds = self.params.speed_m_s * crate::world::TIMESTEP_S;
+        let mut s = 0.0;
+        while s < max_m && w.slips == slips_before && w.grasp_lag_m < lag_m {
+            s += ds;
+            self.tcp = down(pick.x + ux * s, pick.y + uy * s, pick.z, yaw);
+            self.step(w, true)?;
+        }
+        let held = held_at_start && w.slips == slips_before;
+        self.step(w, false)?;
+        let t = self.tcp.translation.vector;
+        self.move_to(w, &down(t.x, t.y, hover, yaw), false)?;
+        self.wait(w, self.params.settle_s, false)?;
+        self.monitor.slips = w.slips;
+        Ok((held, s))
+    }
+}
+
 /// Points along the arc from polar (ρ0, α0) to (ρ1, α1) about `centre`, every `step_rad`,
 /// excluding the start.
 pub fn arc_points(centre: [f64; 2], rho0: f64, a0: f64, rho1: f64, a1: f64, step_rad: f64) -> Vec<[f64; 2]> {
@@ -273,6 +310,16 @@ pub struct HalfHitchPlan {
     /// slack out of the turn (the grasp's force limit bounds the pull), m; 0 skips it.
     pub dress_m: f64,
     pub variant: TieVariant,
+    /// Experimental, off by default (docs/sim.md, "Pull test": tried, not yet working): lay the
+    /// turn from the hole first instead of action 1's straight standing part. Each (arc from
+    /// the hole, α) carries that rope point round against the pole to α, so the standing side
+    /// is short and the rope's bulk ends up beyond the turn, in the tail.
+    pub lay_turn: Option<[(f64, f64); 2]>,
+    /// Experimental, off by default: instead of the fixed dress, pull the end out (at the dress
+    /// speed) until the grasp lags this much (the tail has come through the nip and the turn is
+    /// loaded) or `pull_through_max_m`. Used only while `dress_m > 0`.
+    pub pull_through_lag_m: Option<f64>,
+    pub pull_through_max_m: f64,
     /// +1 counter-clockwise seen from above, −1 clockwise; None: the side the free rope lies on.
     pub sense: Option<f64>,
 }
@@ -291,6 +338,9 @@ impl Default for HalfHitchPlan {
             lift_m: 0.015,
             dress_m: 0.06,
             variant: TieVariant::HalfHitch,
+            lay_turn: None,
+            pull_through_lag_m: None,
+            pull_through_max_m: 0.5,
             sense: None,
         }
     }
@@ -303,6 +353,8 @@ pub struct TieOutcome {
     /// Every grasp held from pick to place (no slip).
     pub all_held: bool,
     pub sense: f64,
+    /// How far the final pull-through dragged the end (0 without it), m.
+    pub pulled_through_m: f64,
 }
 
 impl HalfHitchPlan {
@@ -332,8 +384,25 @@ impl HalfHitchPlan {
     }
 
     fn carry_end(&self, w: &mut World, ex: &mut Executor, f: &PoleFrame, path: &[(f64, f64, f64)]) -> Result<bool, WorldError> {
+        let end_arc = w.rope().length_m - 0.5 * w.rope().segment_m();
         let pc = polar_centreline(w, f);
         let &(rho_e, a_e, _) = pc.last().expect("rope");
+        self.carry_from(w, ex, f, end_arc, (rho_e, a_e), path)
+    }
+
+    /// Carries the rope point at `pick_arc_m` from the hole along `path` (ρ, α, z), from its
+    /// own polar position, α interpolated (the way round the pole is the path's).
+    fn carry(&self, w: &mut World, ex: &mut Executor, f: &PoleFrame, pick_arc_m: f64, path: &[(f64, f64, f64)]) -> Result<bool, WorldError> {
+        let pc = polar_centreline(w, f);
+        let seg_m = w.rope().segment_m();
+        let k = ((pick_arc_m / seg_m).floor() as usize).min(w.rope().segments - 1);
+        let start = ((pc[k].0 + pc[k + 1].0) / 2.0, (pc[k].1 + pc[k + 1].1) / 2.0);
+        self.carry_from(w, ex, f, pick_arc_m, start, path)
+    }
+
+    /// [`Self::carry`] with the path's polar start (ρ, unwrapped α) given.
+    fn carry_from(&self, w: &mut World, ex: &mut Executor, f: &PoleFrame, pick_arc_m: f64, start: (f64, f64), path: &[(f64, f64, f64)]) -> Result<bool, WorldError> {
+        let (rho_e, a_e) = start;
         let r = w.rope().diameter_m / 2.0;
         let min_rho = f.radius_m + r + 0.003;
         // Arc from the end's own (unwrapped) angle to each way-point in turn, radius interpolated.
@@ -356,10 +425,9 @@ impl HalfHitchPlan {
         }
         let place = via.pop().expect("path");
         via_z.pop();
-        let end_arc = w.rope().length_m - 0.5 * w.rope().segment_m();
         ex.run(
             w,
-            &PickPlace { pick_arc_m: end_arc, via_xy_m: via, via_z_m: via_z, place_xy_m: place, transport_z_m: start_z.unwrap_or(r), theta_rad: theta, exit_z_m: None },
+            &PickPlace { pick_arc_m, via_xy_m: via, via_z_m: via_z, place_xy_m: place, transport_z_m: start_z.unwrap_or(r), theta_rad: theta, exit_z_m: None },
         )
     }
 
@@ -379,12 +447,22 @@ impl HalfHitchPlan {
         let start_r = (lay.pole_radius_m - w.rope().segment_m()).max(0.0);
         let mut n = 0;
         let mut all_held = true;
-        // 1. Standing part straight out of the hole.
+        let mut pulled_through = 0.0;
         let _ = start_r;
-        let stand = f.xy(self.first_place.0, self.first_place.1);
-        all_held &= ex.run(w, &PickPlace { pick_arc_m: self.standing_m, via_xy_m: vec![], via_z_m: vec![], place_xy_m: stand, transport_z_m: z_lift, theta_rad: 0.0, exit_z_m: None })?;
-        after(n, w);
-        n += 1;
+        if let Some(turn) = self.lay_turn {
+            // 1'. The turn from the hole, against the pole.
+            for (arc, a) in turn {
+                all_held &= self.carry(w, ex, &f, arc, &[(hug + 0.004, a, z_lift)])?;
+                after(n, w);
+                n += 1;
+            }
+        } else {
+            // 1. Standing part straight out of the hole.
+            let stand = f.xy(self.first_place.0, self.first_place.1);
+            all_held &= ex.run(w, &PickPlace { pick_arc_m: self.standing_m, via_xy_m: vec![], via_z_m: vec![], place_xy_m: stand, transport_z_m: z_lift, theta_rad: 0.0, exit_z_m: None })?;
+            after(n, w);
+            n += 1;
+        }
         // 2–3. Carry the end round.
         let wr = self.wrap_radius_m;
         let three_q = self.variant == TieVariant::ThreeQuarter;
@@ -410,7 +488,21 @@ impl HalfHitchPlan {
         after(n, w);
         n += 1;
         // 5. Dress: pull the end straight out from the pole until the turn is snug.
-        if self.dress_m > 0.0 {
+        if let (Some(lag), true) = (self.pull_through_lag_m, self.dress_m > 0.0) {
+            let pc = polar_centreline(w, &f);
+            let &(_, a_e, _) = pc.last().expect("rope");
+            let saved = ex.params.speed_m_s;
+            ex.params.speed_m_s = 0.03;
+            let dir = f.xy(1.0, a_e);
+            let dir = [dir[0] - f.centre[0], dir[1] - f.centre[1]];
+            let end_arc = w.rope().length_m - 0.5 * w.rope().segment_m();
+            let (held, pulled) = ex.pull_until_taut(w, end_arc, dir, self.pull_through_max_m, lag)?;
+            pulled_through = pulled;
+            all_held &= held;
+            ex.params.speed_m_s = saved;
+            after(n, w);
+            n += 1;
+        } else if self.dress_m > 0.0 {
             let pc = polar_centreline(w, &f);
             let &(rho_e, a_e, _) = pc.last().expect("rope");
             let saved = ex.params.speed_m_s;
@@ -420,6 +512,6 @@ impl HalfHitchPlan {
             after(n, w);
             n += 1;
         }
-        Ok(TieOutcome { actions: n, all_held, sense: f.sense })
+        Ok(TieOutcome { actions: n, all_held, sense: f.sense, pulled_through_m: pulled_through })
     }
 }

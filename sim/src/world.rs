@@ -120,6 +120,16 @@ pub struct World {
     /// the soft weld's force grows with it, so it is the grasp's tension gauge.
     pub grasp_lag_m: f64,
     pub stratum: InitialStratum,
+    /// The table's own contact parameters while a pull test overrides them.
+    table_saved: Option<TableContact>,
+}
+
+#[derive(Debug, Clone, Copy)]
+struct TableContact {
+    friction: f64,
+    solref: [f64; 2],
+    solimp: [f64; 5],
+    priority: i32,
 }
 
 pub const TIMESTEP_S: f64 = 0.002;
@@ -181,6 +191,7 @@ impl World {
             slips: 0,
             grasp_lag_m: 0.0,
             stratum,
+            table_saved: None,
         };
         w.data.forward();
         let n = (settle_s / TIMESTEP_S).round() as usize;
@@ -338,6 +349,78 @@ impl World {
 
     pub fn model(&self) -> &MjModel {
         &self.model
+    }
+
+    /// Sliding friction of rope–table contacts now.
+    pub fn table_friction(&self) -> f64 {
+        self.model.geom_friction()[self.table_geom()][0]
+    }
+
+    /// For a pull test (`../shared/docs/hitch.md`: the table must not hold the knot): rope–table
+    /// contacts with sliding friction `mu` and otherwise exactly the contact they had; `None`
+    /// restores the model as built. Rope–pole and rope–rope contacts are untouched.
+    ///
+    /// MuJoCo takes the larger friction of two geoms of equal priority, so lowering the table's
+    /// alone would change nothing; the table is given priority (its own parameters are then used
+    /// on its contacts) with the solref/solimp its contacts with the rope had by MuJoCo's solmix
+    /// rule (the rope's cable geoms carry MuJoCo's default solref/solimp, not the table's).
+    pub fn set_test_table_friction(&mut self, mu: Option<f64>) {
+        let t = self.table_geom();
+        let r = self.model.body_geomadr()[self.rope_bodies[1]] as usize;
+        let m = self.model.ffi();
+        // SAFETY: the geom_* arrays are C arrays owned by the model (t, r < ngeom; 3, mjNREF = 2
+        // and mjNIMP = 5 values per geom). Friction, priority, solref and solimp are parameters
+        // MuJoCo reads afresh at every collision (safe to change at runtime); no Rust reference
+        // into these arrays is alive here, and the model is not shared with another thread
+        // (World owns both the model and the data).
+        unsafe {
+            let fr = m.geom_friction.add(3 * t);
+            let sr = m.geom_solref.add(2 * t);
+            let si = m.geom_solimp.add(5 * t);
+            let pr = m.geom_priority.add(t);
+            match (mu, self.table_saved) {
+                (Some(mu), saved) => {
+                    let orig = saved.unwrap_or_else(|| {
+                        let mut o = TableContact { friction: *fr, solref: [0.0; 2], solimp: [0.0; 5], priority: *pr };
+                        for i in 0..2 {
+                            o.solref[i] = *sr.add(i);
+                        }
+                        for i in 0..5 {
+                            o.solimp[i] = *si.add(i);
+                        }
+                        o
+                    });
+                    let (mix_t, mix_r) = (m.geom_solmix.add(t).read(), m.geom_solmix.add(r).read());
+                    let mix = if mix_t >= 1e-15 && mix_r >= 1e-15 { mix_t / (mix_t + mix_r) } else if mix_t < 1e-15 && mix_r < 1e-15 { 0.5 } else if mix_t < 1e-15 { 0.0 } else { 1.0 };
+                    let (rsr, rsi) = (m.geom_solref.add(2 * r), m.geom_solimp.add(5 * r));
+                    for i in 0..2 {
+                        *sr.add(i) = mix * orig.solref[i] + (1.0 - mix) * *rsr.add(i);
+                    }
+                    for i in 0..5 {
+                        *si.add(i) = mix * orig.solimp[i] + (1.0 - mix) * *rsi.add(i);
+                    }
+                    *fr = mu.max(0.0);
+                    *pr = orig.priority.max(*m.geom_priority.add(r)) + 1;
+                    self.table_saved = Some(orig);
+                }
+                (None, Some(o)) => {
+                    *fr = o.friction;
+                    *pr = o.priority;
+                    for i in 0..2 {
+                        *sr.add(i) = o.solref[i];
+                    }
+                    for i in 0..5 {
+                        *si.add(i) = o.solimp[i];
+                    }
+                    self.table_saved = None;
+                }
+                (None, None) => {}
+            }
+        }
+    }
+
+    fn table_geom(&self) -> usize {
+        self.model.name_to_id(MjtObjBase::mjOBJ_GEOM, "table").expect("table geom")
     }
 }
 

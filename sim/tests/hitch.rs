@@ -1,6 +1,7 @@
 //! Issue 4: a scripted ground-truth sequence of pick–place actions ties a half hitch that the
 //! checker accepts; its negative controls (end laid over, tuck skipped, ¾ wrap) are rejected;
-//! the same seed gives the same rope bit for bit. And the pull test ("holds", docs/sim.md):
+//! the same seed gives the same rope bit for bit. And the pull test ("holds", docs/sim.md: the
+//! standing part pulled where it enters the turn, rope–table friction lowered for the test):
 //! an untucked wrap fails it. The tie does not pass the pull test yet (ignored test below).
 
 use hitch_sim::hitch_test::{diagram, pull_test, PullTest};
@@ -71,14 +72,16 @@ fn a_scripted_half_hitch_is_formed_and_its_negative_controls_are_rejected() {
 fn the_pull_test_rejects_an_untucked_wrap() {
     let mut t = tie(1, TieVariant::TuckSkipped);
     let f = t.plan.frame_with_sense(&t.world, t.out.sense);
+    let mu = t.world.table_friction();
     let p = pull_test(&mut t.world, &mut t.ex, &f, &PullTest::default()).unwrap();
     eprintln!("{p:?}");
+    assert_eq!(t.world.table_friction(), mu, "the pull test restores the table's friction");
     assert!(!p.holds);
     assert!(p.end_move_m > PullTest::default().max_end_move_m, "the untucked end slides: {p:?}");
 }
 
 #[test]
-#[ignore = "the scripted tie is formed but does not hold yet: under the pull the end slides ~6 cm through the nip (docs/sim.md, 'Pull test')"]
+#[ignore = "the scripted tie is formed but does not hold yet: under the standing-part pull the end slides ~10 cm back through the nip, whose over strand (the slack standing part at the hole) carries no load (docs/sim.md, 'Pull test')"]
 fn a_scripted_half_hitch_holds_under_the_pull_test() {
     let mut t = tie(1, TieVariant::HalfHitch);
     let f = t.plan.frame_with_sense(&t.world, t.out.sense);
