@@ -353,6 +353,11 @@ pub struct ServoConfig {
     /// fingertip centre), m.
     #[serde(default = "default_tcp_offset_m")]
     pub tcp_offset_m: f64,
+    /// The loop sleeps until this long before each deadline and polls the clock for the rest
+    /// (absorbs kernel wake-up latency; costs this much CPU per cycle on its core). 0 = sleep
+    /// all the way. At most a quarter of the period.
+    #[serde(default)]
+    pub spin_us: u64,
     #[serde(default)]
     pub rt: RtConfig,
     pub restart: Option<RestartPolicy>,
@@ -396,6 +401,7 @@ impl Default for ServoConfig {
             max_observation_age_ms: default_obs_age_ms(),
             status_period_ms: default_status_period_ms(),
             tcp_offset_m: default_tcp_offset_m(),
+            spin_us: 0,
             rt: RtConfig::default(),
             restart: None,
         }
@@ -627,6 +633,9 @@ impl Config {
         in_range("servo.rtde_timeout_ms", s.rtde_timeout_ms, 10, 5_000)?;
         in_range("servo.max_observation_age_ms", s.max_observation_age_ms, 1, 60_000)?;
         in_range("servo.status_period_ms", s.status_period_ms, 2, 10_000)?;
+        if s.spin_us * 4 * s.rate_hz as u64 > 1_000_000 {
+            return err("servo.spin_us", format!("{} µs is more than a quarter of the {} Hz period", s.spin_us, s.rate_hz));
+        }
         if !(s.tcp_offset_m.is_finite() && (0.0..=0.5).contains(&s.tcp_offset_m)) {
             return err("servo.tcp_offset_m", format!("{} is outside 0..=0.5", s.tcp_offset_m));
         }
@@ -790,6 +799,9 @@ rate_hz = 500
         assert_eq!(parse(&bad).unwrap_err().key(), Some("bus.root_path"));
         let bad = GOOD.replace("rh_test_", "bad prefix!");
         assert_eq!(parse(&bad).unwrap_err().key(), Some("bus.prefix"));
+        let bad = GOOD.replace("rate_hz = 500", "rate_hz = 500\nspin_us = 600");
+        assert_eq!(parse(&bad).unwrap_err().key(), Some("servo.spin_us"));
+        assert!(parse(&GOOD.replace("rate_hz = 500", "rate_hz = 500\nspin_us = 500")).is_ok());
         let bad = format!("{GOOD}\n[servo.rt]\npriority = 120\n").replace("[servo]\nrate_hz = 500\n", "");
         assert_eq!(parse(&bad).unwrap_err().key(), Some("servo.rt.priority"));
     }

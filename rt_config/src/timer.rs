@@ -1,5 +1,8 @@
 //! Absolute-deadline periodic timer: deadlines are `t0 + k·period`, so sleep jitter never
-//! accumulates into drift (unlike `sleep(period)` in a loop).
+//! accumulates into drift (unlike `sleep(period)` in a loop). Optionally it sleeps only until
+//! `spin` before the deadline and polls the clock for the rest (ur_rtde's `waitPeriod` does the
+//! same): the wake-up latency of the kernel timer is absorbed by the spin, at the cost of that
+//! much CPU per cycle on the loop's own core.
 
 use crate::clock::monotonic_ns;
 use thiserror::Error;
@@ -36,6 +39,7 @@ pub struct PeriodicTimer {
     period_ns: u64,
     next_deadline_ns: u64,
     cycle: u64,
+    spin_ns: u64,
 }
 
 impl PeriodicTimer {
@@ -48,7 +52,18 @@ impl PeriodicTimer {
         if period_ns == 0 {
             return Err(TimerError::ZeroPeriod);
         }
-        Ok(PeriodicTimer { period_ns, next_deadline_ns: first_deadline_ns, cycle: 0 })
+        Ok(PeriodicTimer { period_ns, next_deadline_ns: first_deadline_ns, cycle: 0, spin_ns: 0 })
+    }
+
+    /// Sleep until `spin_ns` before each deadline, then poll the clock up to it (capped at half
+    /// a period; 0 = sleep all the way).
+    pub fn with_spin_ns(mut self, spin_ns: u64) -> Self {
+        self.spin_ns = spin_ns.min(self.period_ns / 2);
+        self
+    }
+
+    pub fn spin_ns(&self) -> u64 {
+        self.spin_ns
     }
 
     pub fn period_ns(&self) -> u64 {
@@ -63,9 +78,10 @@ impl PeriodicTimer {
     /// deadlines are counted in `missed` and skipped (no burst of catch-up cycles).
     pub fn wait(&mut self) -> Result<Tick, TimerError> {
         let deadline = self.next_deadline_ns;
+        let wake = deadline - self.spin_ns.min(deadline);
         let ts = libc::timespec {
-            tv_sec: (deadline / 1_000_000_000) as libc::time_t,
-            tv_nsec: (deadline % 1_000_000_000) as libc::c_long,
+            tv_sec: (wake / 1_000_000_000) as libc::time_t,
+            tv_nsec: (wake % 1_000_000_000) as libc::c_long,
         };
         // SAFETY: valid timespec pointer; a null remainder is allowed with TIMER_ABSTIME.
         let rc = unsafe {
@@ -76,7 +92,11 @@ impl PeriodicTimer {
             libc::EINTR => return Err(TimerError::Interrupted),
             e => return Err(TimerError::Os(e)),
         }
-        let woke = monotonic_ns();
+        let mut woke = monotonic_ns();
+        while woke < deadline {
+            core::hint::spin_loop();
+            woke = monotonic_ns();
+        }
         Ok(self.account(deadline, woke))
     }
 
@@ -116,6 +136,19 @@ mod tests {
             expected = tick.deadline_ns + (tick.missed + 1) * period;
         }
         assert_eq!(ticks.last().unwrap().cycle, 20);
+    }
+
+    #[test]
+    fn spinning_never_returns_before_the_deadline() {
+        let period = 1_000_000;
+        let mut t = PeriodicTimer::new(period).unwrap().with_spin_ns(300_000);
+        assert_eq!(t.spin_ns(), 300_000);
+        for _ in 0..50 {
+            let tick = t.wait().unwrap();
+            assert!(tick.woke_ns >= tick.deadline_ns, "{tick:?}");
+        }
+        // Capped at half a period.
+        assert_eq!(PeriodicTimer::new(period).unwrap().with_spin_ns(10 * period).spin_ns(), period / 2);
     }
 
     #[test]

@@ -1,10 +1,12 @@
 //! Servo loop timing: a 500 Hz loop doing the servo's per-cycle work (IK nearest the last target
 //! for a moving TCP), on the absolute-deadline timer (`clock_nanosleep(TIMER_ABSTIME)`, what
-//! hitch-servo uses) against a plain `sleep(period)` loop, idle and with the other core loaded.
+//! hitch-servo uses), the same timer sleeping to `--spin-us` before each deadline and spinning
+//! the rest (`servo.spin_us`), and a plain `sleep(period)` loop, idle and with the other core
+//! loaded.
 //! Period error = wake-up time − ideal deadline (timer) or actual − nominal period (sleep loop);
 //! missed = whole periods lost. Reports p50/p99/p99.9/max.
 //!
-//! `./target/release/bench-servo-loop [--seconds 60] [--priority 80] [--cpu 0]`
+//! `./target/release/bench-servo-loop [--seconds 60] [--priority 80] [--cpu 0] [--spin-us 150]`
 
 use clap::Parser;
 use hdrhistogram::Histogram;
@@ -16,7 +18,7 @@ use std::sync::Arc;
 
 #[derive(Debug, Parser)]
 struct Args {
-    /// Seconds per loop and scenario (4 runs in all).
+    /// Seconds per loop and scenario (6 runs in all).
     #[arg(long, default_value_t = 60.0)]
     seconds: f64,
     /// SCHED_FIFO priority for the loop thread (0 = SCHED_OTHER).
@@ -25,6 +27,15 @@ struct Args {
     /// CPU the loop is pinned to; the load runs on the others.
     #[arg(long, default_value_t = 0)]
     cpu: usize,
+    /// Spin before each deadline for the spinning variant, µs.
+    #[arg(long, default_value_t = 150)]
+    spin_us: u64,
+}
+
+#[derive(Debug, Clone, Copy)]
+enum Loop {
+    Timer { spin_ns: u64 },
+    Sleep,
 }
 
 const PERIOD_NS: u64 = 2_000_000;
@@ -50,12 +61,12 @@ impl Work {
     }
 }
 
-fn run(timer_loop: bool, seconds: f64, work: &mut Work) -> anyhow::Result<(Histogram<u64>, u64)> {
+fn run(kind: Loop, seconds: f64, work: &mut Work) -> anyhow::Result<(Histogram<u64>, u64)> {
     let mut h = Histogram::<u64>::new_with_bounds(1, 1_000_000_000, 3)?;
     let n = (seconds * 500.0) as u64;
     let mut missed = 0u64;
-    if timer_loop {
-        let mut timer = PeriodicTimer::new(PERIOD_NS)?;
+    if let Loop::Timer { spin_ns } = kind {
+        let mut timer = PeriodicTimer::new(PERIOD_NS)?.with_spin_ns(spin_ns);
         for _ in 0..n {
             let tick = loop {
                 match timer.wait() {
@@ -106,13 +117,18 @@ fn main() -> anyhow::Result<()> {
                 }));
             }
         }
-        for timer_loop in [true, false] {
-            let (h, missed) = run(timer_loop, a.seconds, &mut work)?;
+        for kind in [Loop::Timer { spin_ns: 0 }, Loop::Timer { spin_ns: a.spin_us * 1_000 }, Loop::Sleep] {
+            let (h, missed) = run(kind, a.seconds, &mut work)?;
+            let name = match kind {
+                Loop::Timer { spin_ns: 0 } => "abs-deadline".to_string(),
+                Loop::Timer { spin_ns } => format!("abs+spin {} µs", spin_ns / 1_000),
+                Loop::Sleep => "sleep(period)".to_string(),
+            };
             let (n, p50, _p90, p99, p999, max) = summarize(&h);
             println!(
                 "{:<10} {:<16} {n:>7} {:>10} {:>10} {:>10} {:>10} {missed:>7}",
                 if loaded { "other core" } else { "idle" },
-                if timer_loop { "abs-deadline" } else { "sleep(period)" },
+                name,
                 fmt_ns(p50),
                 fmt_ns(p99),
                 fmt_ns(p999),

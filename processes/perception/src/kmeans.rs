@@ -426,7 +426,9 @@ impl KMeans {
         KMeansResult { inertia, iterations, converged }
     }
 
-    /// Lloyd's iterations from the given centres on weighted points.
+    /// Lloyd's iterations from the given centres on weighted points, until no point changes
+    /// its centre (no shift tolerance: a coreset solution handed on to the points should be a
+    /// true fixed point, so that the polish on the points has little left to do).
     pub fn refine_weighted(
         &mut self,
         pts: &[[f64; 3]],
@@ -436,14 +438,19 @@ impl KMeans {
         centers: &mut [[f64; 3]],
     ) -> KMeansResult {
         assert!(pts.len() <= self.capacity && k <= self.max_k && pts.len() >= k && w.len() >= pts.len());
-        self.lloyd(pts, w, k, max_iter, centers)
+        self.lloyd_tol(pts, w, k, max_iter, centers, 0.0)
     }
 
     fn lloyd(&mut self, pts: &[[f64; 3]], w: &[f64], k: usize, max_iter: usize, centers: &mut [[f64; 3]]) -> KMeansResult {
+        self.lloyd_tol(pts, w, k, max_iter, centers, TOL)
+    }
+
+    /// Lloyd with Hamerly's bounds; stops when no point changes its centre or the total squared
+    /// centre shift is ≤ `tol_rel` × the mean per-axis variance (scikit-learn's rule with its
+    /// default tol = TOL).
+    fn lloyd_tol(&mut self, pts: &[[f64; 3]], w: &[f64], k: usize, max_iter: usize, centers: &mut [[f64; 3]], tol_rel: f64) -> KMeansResult {
         let n = pts.len();
-        // scikit-learn's stopping rule: total squared centre shift ≤ 1e-4 × mean per-axis
-        // variance of the data (or no point changes its centre).
-        let tol = TOL * mean_variance(pts, &w[..n]);
+        let tol = tol_rel * mean_variance(pts, &w[..n]);
         // Initial assignment: nearest and second-nearest centre.
         self.sums[..k].fill([0.0; 3]);
         self.counts[..k].fill(0.0);

@@ -156,40 +156,145 @@ pub fn segment(frame: &RgbdFrameV1, rays: &RayTable, p: &SegmentParams, cloud: &
     let t = frame.base_from_camera.translation_m;
     let (lo, hi) = (p.rope_rgb_min, p.rope_rgb_max);
     let (zlo, zhi) = (p.table_z_m + p.min_height_m, p.table_z_m + p.max_height_m);
-    for i in 0..IMAGE_PIXELS {
-        let (cr, cg, cb) = (frame.rgb[3 * i], frame.rgb[3 * i + 1], frame.rgb[3 * i + 2]);
-        if cr < lo[0] || cr > hi[0] || cg < lo[1] || cg > hi[1] || cb < lo[2] || cb > hi[2] {
-            continue;
+    let thresholds = ColourRange::new(lo, hi);
+    const _: () = assert!(IMAGE_PIXELS % 16 == 0);
+    'blocks: for b in 0..IMAGE_PIXELS / 16 {
+        // Colour test for 16 pixels at once (most pixels are not rope); then only the rope
+        // coloured ones, in order.
+        let block: &[u8; 48] = frame.rgb[48 * b..48 * b + 48].try_into().unwrap_or(&[0; 48]);
+        let mut m = thresholds.mask16(block);
+        while m != 0 {
+            let i = 16 * b + m.trailing_zeros() as usize / 3;
+            m &= m - 1;
+            s.colour_pixels += 1;
+            let raw = frame.depth[i];
+            let d = raw as f32 * unit;
+            if raw == 0 || d < dmin || d > dmax {
+                s.no_depth += 1;
+                continue;
+            }
+            let ray = rays.ray(i);
+            let (xc, yc, zc) = ((ray[0] * d) as f64, (ray[1] * d) as f64, d as f64);
+            let zb = r[2][0] * xc + r[2][1] * yc + r[2][2] * zc + t[2];
+            if zb < zlo || zb > zhi {
+                s.off_table_band += 1;
+                continue;
+            }
+            if cloud.len() == cap {
+                s.over_capacity = true;
+                break 'blocks;
+            }
+            let xb = r[0][0] * xc + r[0][1] * yc + r[0][2] * zc + t[0];
+            let yb = r[1][0] * xc + r[1][1] * yc + r[1][2] * zc + t[1];
+            cloud.push([xb as f32, yb as f32, zb as f32]);
         }
-        s.colour_pixels += 1;
-        let raw = frame.depth[i];
-        let d = raw as f32 * unit;
-        if raw == 0 || d < dmin || d > dmax {
-            s.no_depth += 1;
-            continue;
-        }
-        let ray = rays.ray(i);
-        let (xc, yc, zc) = ((ray[0] * d) as f64, (ray[1] * d) as f64, d as f64);
-        let zb = r[2][0] * xc + r[2][1] * yc + r[2][2] * zc + t[2];
-        if zb < zlo || zb > zhi {
-            s.off_table_band += 1;
-            continue;
-        }
-        if cloud.len() == cap {
-            s.over_capacity = true;
-            break;
-        }
-        let xb = r[0][0] * xc + r[0][1] * yc + r[0][2] * zc + t[0];
-        let yb = r[1][0] * xc + r[1][1] * yc + r[1][2] * zc + t[1];
-        cloud.push([xb as f32, yb as f32, zb as f32]);
     }
     s.points = cloud.len() as u32;
     s
 }
 
+/// The configured RGB box, laid out for 16 interleaved RGB pixels (48 bytes: byte o is channel
+/// o mod 3).
+struct ColourRange {
+    lo: [[u8; 16]; 3],
+    hi: [[u8; 16]; 3],
+}
+
+/// Bits 0, 3, 6, …, 45: the first byte of each of 16 pixels in a 48-bit byte mask.
+const PIXEL_BITS: u64 = {
+    let mut m = 0u64;
+    let mut j = 0;
+    while j < 16 {
+        m |= 1 << (3 * j);
+        j += 1;
+    }
+    m
+};
+
+impl ColourRange {
+    fn new(lo: [u8; 3], hi: [u8; 3]) -> ColourRange {
+        let mut r = ColourRange { lo: [[0; 16]; 3], hi: [[0; 16]; 3] };
+        for v in 0..3 {
+            for i in 0..16 {
+                r.lo[v][i] = lo[(16 * v + i) % 3];
+                r.hi[v][i] = hi[(16 * v + i) % 3];
+            }
+        }
+        r
+    }
+
+    /// Bit 3j set when pixel j of the block is inside the box (all three channels).
+    #[inline]
+    fn mask16(&self, rgb: &[u8; 48]) -> u64 {
+        let bytes = self.byte_mask(rgb);
+        bytes & (bytes >> 1) & (bytes >> 2) & PIXEL_BITS
+    }
+
+    /// Bit o set when byte o is inside its channel's range (SSE2: saturating differences).
+    #[cfg(target_arch = "x86_64")]
+    #[inline]
+    fn byte_mask(&self, rgb: &[u8; 48]) -> u64 {
+        use core::arch::x86_64::*;
+        let mut out = 0u64;
+        for v in 0..3 {
+            // SAFETY: SSE2 is part of x86_64; every load reads 16 bytes inside its array.
+            let bits = unsafe {
+                let x = _mm_loadu_si128(rgb.as_ptr().add(16 * v) as *const __m128i);
+                let lo = _mm_loadu_si128(self.lo[v].as_ptr() as *const __m128i);
+                let hi = _mm_loadu_si128(self.hi[v].as_ptr() as *const __m128i);
+                let outside = _mm_or_si128(_mm_subs_epu8(x, hi), _mm_subs_epu8(lo, x));
+                _mm_movemask_epi8(_mm_cmpeq_epi8(outside, _mm_setzero_si128())) as u32 as u64
+            };
+            out |= bits << (16 * v);
+        }
+        out
+    }
+
+    #[cfg(not(target_arch = "x86_64"))]
+    #[inline]
+    fn byte_mask(&self, rgb: &[u8; 48]) -> u64 {
+        self.byte_mask_scalar(rgb)
+    }
+
+    #[cfg_attr(target_arch = "x86_64", allow(dead_code))]
+    fn byte_mask_scalar(&self, rgb: &[u8; 48]) -> u64 {
+        let mut out = 0u64;
+        for (o, &x) in rgb.iter().enumerate() {
+            let (v, i) = (o / 16, o % 16);
+            out |= ((x >= self.lo[v][i] && x <= self.hi[v][i]) as u64) << o;
+        }
+        out
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn block_colour_mask_matches_the_per_pixel_test() {
+        let (lo, hi) = ([10u8, 0, 200], [60u8, 255, 255]);
+        let c = ColourRange::new(lo, hi);
+        let mut s = 12345u64;
+        for round in 0..2000 {
+            let mut rgb = [0u8; 48];
+            for x in rgb.iter_mut() {
+                s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                // Values at and around the bounds, and anywhere.
+                let pick = [9u8, 10, 11, 59, 60, 61, 199, 200, 201, 0, 255, (s >> 56) as u8];
+                *x = pick[(s >> 33) as usize % pick.len()];
+            }
+            let mut want = 0u64;
+            for j in 0..16 {
+                let px = &rgb[3 * j..3 * j + 3];
+                if (0..3).all(|k| px[k] >= lo[k] && px[k] <= hi[k]) {
+                    want |= 1 << (3 * j);
+                }
+            }
+            assert_eq!(c.mask16(&rgb), want, "round {round}");
+            assert_eq!(c.byte_mask(&rgb), c.byte_mask_scalar(&rgb), "round {round}");
+        }
+    }
 
     #[test]
     fn undistort_inverts_distort() {

@@ -119,7 +119,7 @@ pub fn run(ctx: &mut Context) -> anyhow::Result<()> {
     }
     heartbeat.set(HealthState::NoRobot, "robot_host = none");
     let max_age_ns = cfg.max_observation_age_ms * 1_000_000;
-    let mut timer = PeriodicTimer::new(1_000_000_000 / cfg.rate_hz as u64)?;
+    let mut timer = PeriodicTimer::new(1_000_000_000 / cfg.rate_hz as u64)?.with_spin_ns(cfg.spin_us * 1_000);
     let mut last = LastAction {
         seq: 0,
         frame_seq: 0,
@@ -266,7 +266,7 @@ fn run_robot(
     let max_age_ns = cfg.max_observation_age_ms * 1_000_000;
     let hb_timeout_ns = cfg.heartbeat_timeout_ms * 1_000_000;
     let stale_ns = cfg.rtde_timeout_ms * 1_000_000;
-    let mut timer = PeriodicTimer::new(1_000_000_000 / cfg.rate_hz as u64)?;
+    let mut timer = PeriodicTimer::new(1_000_000_000 / cfg.rate_hz as u64)?.with_spin_ns(cfg.spin_us * 1_000);
     let dt_s = 1.0 / cfg.rate_hz as f64;
     let mut last_seen_ns = [0u64; SOURCES];
     let mut link: Option<RobotLink> = None;
@@ -304,7 +304,7 @@ fn run_robot(
                 Ok(l) => {
                     heartbeat.set(HealthState::Ok, "controller connected");
                     link = Some(l);
-                    timer = PeriodicTimer::new(1_000_000_000 / cfg.rate_hz as u64)?;
+                    timer = PeriodicTimer::new(1_000_000_000 / cfg.rate_hz as u64)?.with_spin_ns(cfg.spin_us * 1_000);
                 }
                 Err(e) => {
                     heartbeat.set(HealthState::Fault, &format!("controller: {e}"));

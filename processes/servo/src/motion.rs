@@ -23,6 +23,11 @@ pub struct MotionParams {
     /// Slow speed near the rope (descend, lower).
     pub approach_speed_m_s: f64,
     pub yaw_rate_rad_s: f64,
+    /// Peak TCP acceleration and yaw acceleration of a segment: with the speeds they size each
+    /// segment's duration, so that joint accelerations stay inside the UR10e limits the servo
+    /// checks every cycle (yaw is the last wrist joint almost one to one).
+    pub accel_m_s2: f64,
+    pub yaw_accel_rad_s2: f64,
     pub close_s: f64,
     pub open_s: f64,
     /// Workspace of pick/place points (base frame): x, y, z ranges.
@@ -39,6 +44,8 @@ impl Default for MotionParams {
             speed_m_s: 0.20,
             approach_speed_m_s: 0.08,
             yaw_rate_rad_s: 1.5,
+            accel_m_s2: 0.5,
+            yaw_accel_rad_s2: 0.9,
             close_s: 0.5,
             open_s: 0.4,
             workspace_min_m: [0.2, -0.6, -0.01],
@@ -143,8 +150,14 @@ impl Plan {
         let mut push = |phase, from: DownPose, to: DownPose, speed: f64, closed: bool, dwell_s: f64| {
             let d = ((0..3).map(|i| (to.p_m[i] - from.p_m[i]).powi(2)).sum::<f64>()).sqrt();
             let dyaw = (to.yaw_rad - from.yaw_rad).abs();
-            // Minimum jerk peaks at 1.875× the mean speed: size the duration for the peak.
-            let t = (1.875 * d / speed).max(1.875 * dyaw / p.yaw_rate_rad_s).max(dwell_s).max(0.05);
+            // Minimum jerk peaks at 1.875× the mean speed and at 5.774·D/T² in acceleration:
+            // size the duration for both peaks, in translation and in yaw.
+            let t = (1.875 * d / speed)
+                .max(1.875 * dyaw / p.yaw_rate_rad_s)
+                .max((5.774 * d / p.accel_m_s2).sqrt())
+                .max((5.774 * dyaw / p.yaw_accel_rad_s2).sqrt())
+                .max(dwell_s)
+                .max(0.05);
             plan.segs[plan.n] = Segment { phase, from, to, duration_s: t, gripper_closed: closed };
             plan.n += 1;
             plan.total_s += t;
@@ -214,21 +227,39 @@ pub enum TargetError {
     Jump { joint: usize, step_rad: f64, limit_rad: f64 },
     #[error("target outside the joint limits")]
     Limits,
+    #[error("joint {joint} would accelerate at {accel_rad_s2:.3} rad/s² (limit {limit_rad_s2:.3})")]
+    Accel { joint: usize, accel_rad_s2: f64, limit_rad_s2: f64 },
 }
 
 /// Joint target for TCP `pose` nearest `q_prev`, refused when any joint would exceed its speed
-/// limit (× `margin`) over `dt_s`: the arm never jumps.
-pub fn joint_target(model: &UrModel, pose: &DownPose, q_prev: &[f64; 6], dt_s: f64, margin: f64) -> Result<[f64; 6], TargetError> {
+/// limit or, from the previous command's joint velocity `qd_prev_rad_s`, its acceleration limit
+/// (both × `margin`) over `dt_s`: the arm never jumps or jerks. Returns the target and the joint
+/// velocity it commands.
+pub fn joint_target(
+    model: &UrModel,
+    pose: &DownPose,
+    q_prev: &[f64; 6],
+    qd_prev_rad_s: &[f64; 6],
+    dt_s: f64,
+    margin: f64,
+) -> Result<([f64; 6], [f64; 6]), TargetError> {
     let q = model.ik_nearest(&pose.iso(), q_prev)?;
     model.check_limits(&q).map_err(|_| TargetError::Limits)?;
+    let mut qd = [0.0; 6];
     for j in 0..6 {
         let step = (q[j] - q_prev[j]).abs();
         let limit = model.limits.qd_max_rad_s[j] * dt_s * margin;
-        if step > limit {
+        if !(step <= limit) {
             return Err(TargetError::Jump { joint: j, step_rad: step, limit_rad: limit });
         }
+        qd[j] = (q[j] - q_prev[j]) / dt_s;
+        let accel = (qd[j] - qd_prev_rad_s[j]).abs() / dt_s;
+        let limit = model.limits.qdd_max_rad_s2[j] * margin;
+        if !(accel <= limit) {
+            return Err(TargetError::Accel { joint: j, accel_rad_s2: accel, limit_rad_s2: limit });
+        }
     }
-    Ok(q)
+    Ok((q, qd))
 }
 
 #[cfg(test)]
@@ -271,6 +302,7 @@ mod tests {
         let plan = Plan::new(s0, [0.9, -0.3, 0.005], -1.2, 1.5, [0.4, 0.4, 0.005], &p).unwrap();
         let dt = 0.002;
         let mut q = q0;
+        let mut qd = [0.0; 6];
         let mut prev = plan.sample(0.0).pose;
         let mut t = 0.0;
         while t < plan.total_s + 0.1 {
@@ -278,10 +310,36 @@ mod tests {
             let s = plan.sample(t);
             let v = ((0..3).map(|i| (s.pose.p_m[i] - prev.p_m[i]).powi(2)).sum::<f64>()).sqrt() / dt;
             assert!(v <= p.speed_m_s * 1.01, "TCP speed {v} at t {t}");
-            q = joint_target(&m, &s.pose, &q, dt, 1.0).unwrap_or_else(|e| panic!("t {t}: {e}"));
+            // Margin 1.0: within the UR10e's speed and acceleration limits at every cycle.
+            (q, qd) = joint_target(&m, &s.pose, &q, &qd, dt, 1.0).unwrap_or_else(|e| panic!("t {t}: {e}"));
             prev = s.pose;
         }
         assert!(ur_kinematics::max_joint_step_rad(&q, &q0) < 1e-6, "back at the observation pose");
+    }
+
+    #[test]
+    fn plans_stay_within_joint_speed_and_acceleration_limits_across_the_action_space() {
+        let p = MotionParams::default();
+        let m = model();
+        let q0 = rt_config::SimConfig::default().q_initial_rad;
+        let s0 = DownPose::from_iso(&m.fk(&q0));
+        let dt = 0.002;
+        let picks = [[0.5, 0.0, 0.005], [0.75, 0.25, 0.005], [0.45, -0.2, 0.02]];
+        let places = [[0.5, 0.01, 0.005], [0.8, -0.1, 0.005], [0.6, 0.3, 0.01]];
+        for pick in picks {
+            for place in places {
+                for (grasp_yaw, theta) in [(0.0, 1.5707), (1.2, -1.5707), (-0.7, 0.3), (0.4, 0.0)] {
+                    let plan = Plan::new(s0, pick, grasp_yaw, theta, place, &p).unwrap();
+                    let (mut q, mut qd) = (q0, [0.0; 6]);
+                    let mut t = 0.0;
+                    while t < plan.total_s + 0.05 {
+                        t += dt;
+                        (q, qd) = joint_target(&m, &plan.sample(t).pose, &q, &qd, dt, 1.0)
+                            .unwrap_or_else(|e| panic!("pick {pick:?} place {place:?} yaw {grasp_yaw} θ {theta} t {t}: {e}"));
+                    }
+                }
+            }
+        }
     }
 
     #[test]
@@ -294,6 +352,13 @@ mod tests {
         let m = model();
         let q0 = rt_config::SimConfig::default().q_initial_rad;
         let far = DownPose { p_m: [0.9, -0.4, 0.1], yaw_rad: 1.0 };
-        assert!(matches!(joint_target(&m, &far, &q0, 0.002, 1.0), Err(TargetError::Jump { .. })));
+        assert!(matches!(joint_target(&m, &far, &q0, &[0.0; 6], 0.002, 1.0), Err(TargetError::Jump { .. })));
+        // A target within the speed limit but a step change of velocity from rest is refused.
+        let q1 = m.fk(&q0);
+        let near = DownPose::from_iso(&Isometry3::from_parts((q1.translation.vector + nalgebra::Vector3::new(0.0002, 0.0, 0.0)).into(), q1.rotation));
+        assert!(matches!(joint_target(&m, &near, &q0, &[0.0; 6], 0.002, 1.0), Err(TargetError::Accel { .. })));
+        // NaN never passes as "within the limit".
+        let nan = DownPose { p_m: [f64::NAN, 0.0, 0.5], yaw_rad: 0.0 };
+        assert!(joint_target(&m, &nan, &q0, &[0.0; 6], 0.002, 1.0).is_err());
     }
 }

@@ -211,6 +211,8 @@ pub struct Execution {
     plan: Plan,
     t_s: f64,
     q_cmd: [f64; 6],
+    /// Joint velocity the last command implied (the acceleration check's reference).
+    qd_cmd_rad_s: [f64; 6],
     pub phase: ExecPhase,
     pub gripper_closed: bool,
 }
@@ -221,7 +223,15 @@ impl Execution {
         let start = DownPose::from_iso(&vec_to_pose(&state.tcp_pose));
         let plan = Plan::new(start, pick_m, grasp_yaw_rad, theta_rad, place_m, p)?;
         plan.check_reachable(model, &state.q_rad)?;
-        Ok(Execution { plan, t_s: 0.0, q_cmd: state.q_rad, phase: ExecPhase::PreGrasp, gripper_closed: state.gripper_closed() })
+        // Starts from rest: executions begin only once the arm has settled.
+        Ok(Execution {
+            plan,
+            t_s: 0.0,
+            q_cmd: state.q_rad,
+            qd_cmd_rad_s: [0.0; 6],
+            phase: ExecPhase::PreGrasp,
+            gripper_closed: state.gripper_closed(),
+        })
     }
 
     pub fn total_s(&self) -> f64 {
@@ -235,9 +245,9 @@ impl Execution {
         if s.done {
             return Ok(None);
         }
-        // 1.2: the minimum-jerk profile stays within the joint limits with margin; a target
-        // beyond this is a planning error, never sent.
-        self.q_cmd = joint_target(model, &s.pose, &self.q_cmd, dt_s, 1.2)?;
+        // 1.2: the minimum-jerk profile stays within the joint speed and acceleration limits
+        // with margin; a target beyond this is a planning error, never sent.
+        (self.q_cmd, self.qd_cmd_rad_s) = joint_target(model, &s.pose, &self.q_cmd, &self.qd_cmd_rad_s, dt_s, 1.2)?;
         self.phase = s.phase;
         self.gripper_closed = s.gripper_closed;
         Ok(Some(Command { cmd: reg::CMD_SERVO, q_rad: self.q_cmd, gripper_closed: s.gripper_closed, lookahead_s: 0.05, gain: 600.0, stop_decel_rad_s2: 4.0 }))
