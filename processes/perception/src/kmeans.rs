@@ -256,18 +256,9 @@ impl KMeans {
         let mut converged = false;
         while iterations < max_iter {
             iterations += 1;
-            for j in 0..k {
-                let c = self.counts[j];
-                self.new_centers[j] = if c > 0.0 {
-                    let s = self.sums[j];
-                    [s[0] / c, s[1] / c, s[2] / c]
-                } else {
-                    centers[j]
-                };
-            }
             if self.counts[..k].iter().any(|&c| c <= 0.0) {
-                // An emptied centre (rare): back to per-point bounds everywhere, then relocate
-                // as the plain path does (the worst-served point).
+                // An emptied centre (rare): back to per-point bounds everywhere, so that the
+                // relocation can pick the worst-served point as the plain path does.
                 for (gi, g) in groups.iter().enumerate() {
                     if !self.g_mixed[gi] {
                         self.g_mixed[gi] = true;
@@ -276,59 +267,22 @@ impl KMeans {
                         self.lower[range].fill(self.g_lower[gi]);
                     }
                 }
-                for j in 0..k {
-                    if self.counts[j] <= 0.0 {
-                        let (far, _) = self.upper[..n]
-                            .iter()
-                            .enumerate()
-                            .fold((0, -1.0), |b, (i, &u)| if u > b.1 { (i, u) } else { b });
-                        let p = pts[far];
-                        let old = self.assign[far] as usize;
-                        self.move_point(old, j, &p, 1.0);
-                        self.assign[far] = j as u32;
-                        self.new_centers[j] = p;
-                        self.upper[far] = 0.0;
-                        self.lower[far] = 0.0;
-                    }
-                }
             }
-            let mut max_move = 0.0f64;
-            let (mut arg_max, mut second_move) = (0, 0.0f64);
-            let mut shift2 = 0.0;
-            for j in 0..k {
-                let m2 = d2(&centers[j], &self.new_centers[j]);
-                shift2 += m2;
-                let m = m2.sqrt();
-                self.moved[j] = m;
-                if m > max_move {
-                    second_move = max_move;
-                    max_move = m;
-                    arg_max = j;
-                } else if m > second_move {
-                    second_move = m;
-                }
-                centers[j] = self.new_centers[j];
-            }
-            if shift2 <= tol {
+            let ones = core::mem::take(&mut self.ones);
+            let mv = self.step_centres(pts, &ones[..n], k, centers);
+            self.ones = ones;
+            if mv.shift2 <= tol {
                 converged = true;
                 break;
             }
-            for j in 0..k {
-                let mut m = f64::INFINITY;
-                for jj in 0..k {
-                    if jj != j {
-                        m = m.min(d2(&centers[j], &centers[jj]));
-                    }
-                }
-                self.half_sep[j] = if k > 1 { 0.5 * m.sqrt() } else { f64::INFINITY };
-            }
+            self.update_half_sep(k, centers);
             let mut changed = 0;
             for (gi, g) in groups.iter().enumerate() {
                 let range = g.start as usize..(g.start + g.len) as usize;
                 if !self.g_mixed[gi] {
                     let a = self.g_assign[gi] as usize;
                     self.g_upper[gi] += self.moved[a];
-                    self.g_lower[gi] -= if a == arg_max { second_move } else { max_move };
+                    self.g_lower[gi] -= if a == mv.arg_max { mv.second_move } else { mv.max_move };
                     let bound = self.half_sep[a].max(self.g_lower[gi]);
                     if self.g_upper[gi] <= bound {
                         continue;
@@ -371,26 +325,7 @@ impl KMeans {
                     continue;
                 }
                 for i in range {
-                    let a = self.assign[i] as usize;
-                    self.upper[i] += self.moved[a];
-                    self.lower[i] -= if a == arg_max { second_move } else { max_move };
-                    let bound = self.half_sep[a].max(self.lower[i]);
-                    if self.upper[i] <= bound {
-                        continue;
-                    }
-                    let p = pts[i];
-                    self.upper[i] = d2(&p, &centers[a]).sqrt();
-                    if self.upper[i] <= bound {
-                        continue;
-                    }
-                    let (b, u, l) = nearest_two(&p, &centers[..k]);
-                    self.upper[i] = u;
-                    self.lower[i] = l;
-                    if b != a {
-                        self.move_point(a, b, &p, 1.0);
-                        self.assign[i] = b as u32;
-                        changed += 1;
-                    }
+                    changed += self.hamerly_point(i, pts, 1.0, k, centers, &mv) as usize;
                 }
             }
             if changed == 0 {
@@ -466,88 +401,16 @@ impl KMeans {
         let mut converged = false;
         while iterations < max_iter {
             iterations += 1;
-            // Move centres to their means; an emptied centre takes the worst-served point.
-            for j in 0..k {
-                let c = self.counts[j];
-                self.new_centers[j] = if c > 0.0 {
-                    let s = self.sums[j];
-                    [s[0] / c, s[1] / c, s[2] / c]
-                } else {
-                    centers[j]
-                };
-            }
-            for j in 0..k {
-                if self.counts[j] <= 0.0 {
-                    let (far, _) = self.upper[..n]
-                        .iter()
-                        .enumerate()
-                        .fold((0, -1.0), |b, (i, &u)| if u > b.1 { (i, u) } else { b });
-                    let p = pts[far];
-                    let old = self.assign[far] as usize;
-                    self.move_point(old, j, &p, w[far]);
-                    self.assign[far] = j as u32;
-                    self.new_centers[j] = p;
-                    self.upper[far] = 0.0;
-                    self.lower[far] = 0.0;
-                }
-            }
-            let mut max_move = 0.0f64;
-            let (mut arg_max, mut second_move) = (0, 0.0f64);
-            let mut shift2 = 0.0;
-            for j in 0..k {
-                let m2 = d2(&centers[j], &self.new_centers[j]);
-                shift2 += m2;
-                let m = m2.sqrt();
-                self.moved[j] = m;
-                if m > max_move {
-                    second_move = max_move;
-                    max_move = m;
-                    arg_max = j;
-                } else if m > second_move {
-                    second_move = m;
-                }
-                centers[j] = self.new_centers[j];
-            }
-            if shift2 <= tol {
+            let mv = self.step_centres(pts, w, k, centers);
+            if mv.shift2 <= tol {
                 converged = true;
                 break;
             }
-            for i in 0..n {
-                let a = self.assign[i] as usize;
-                self.upper[i] += self.moved[a];
-                self.lower[i] -= if a == arg_max { second_move } else { max_move };
-            }
-            // Half the distance from each centre to its nearest other centre.
-            for j in 0..k {
-                let mut m = f64::INFINITY;
-                for jj in 0..k {
-                    if jj != j {
-                        m = m.min(d2(&centers[j], &centers[jj]));
-                    }
-                }
-                self.half_sep[j] = if k > 1 { 0.5 * m.sqrt() } else { f64::INFINITY };
-            }
+            self.update_half_sep(k, centers);
             // Reassign with Hamerly's test.
             let mut changed = 0;
             for i in 0..n {
-                let a = self.assign[i] as usize;
-                let bound = self.half_sep[a].max(self.lower[i]);
-                if self.upper[i] <= bound {
-                    continue;
-                }
-                let p = pts[i];
-                self.upper[i] = d2(&p, &centers[a]).sqrt();
-                if self.upper[i] <= bound {
-                    continue;
-                }
-                let (b, u, l) = nearest_two(&p, &centers[..k]);
-                self.upper[i] = u;
-                self.lower[i] = l;
-                if b != a {
-                    self.move_point(a, b, &p, w[i]);
-                    self.assign[i] = b as u32;
-                    changed += 1;
-                }
+                changed += self.hamerly_point(i, pts, w[i], k, centers, &mv) as usize;
             }
             if changed == 0 {
                 converged = true;
@@ -569,6 +432,92 @@ impl KMeans {
         KMeansResult { inertia, iterations, converged }
     }
 
+    /// Moves the centres to their means (an emptied centre takes the worst-served point, by
+    /// the per-point upper bounds) and records how far each moved.
+    fn step_centres(&mut self, pts: &[[f64; 3]], w: &[f64], k: usize, centers: &mut [[f64; 3]]) -> Moves {
+        let n = pts.len();
+        for j in 0..k {
+            let c = self.counts[j];
+            self.new_centers[j] = if c > 0.0 {
+                let s = self.sums[j];
+                [s[0] / c, s[1] / c, s[2] / c]
+            } else {
+                centers[j]
+            };
+        }
+        for j in 0..k {
+            if self.counts[j] <= 0.0 {
+                let (far, _) = self.upper[..n]
+                    .iter()
+                    .enumerate()
+                    .fold((0, -1.0), |b, (i, &u)| if u > b.1 { (i, u) } else { b });
+                let p = pts[far];
+                let old = self.assign[far] as usize;
+                self.move_point(old, j, &p, w[far]);
+                self.assign[far] = j as u32;
+                self.new_centers[j] = p;
+                self.upper[far] = 0.0;
+                self.lower[far] = 0.0;
+            }
+        }
+        let mut mv = Moves { shift2: 0.0, max_move: 0.0, arg_max: 0, second_move: 0.0 };
+        for j in 0..k {
+            let m2 = d2(&centers[j], &self.new_centers[j]);
+            mv.shift2 += m2;
+            let m = m2.sqrt();
+            self.moved[j] = m;
+            if m > mv.max_move {
+                mv.second_move = mv.max_move;
+                mv.max_move = m;
+                mv.arg_max = j;
+            } else if m > mv.second_move {
+                mv.second_move = m;
+            }
+            centers[j] = self.new_centers[j];
+        }
+        mv
+    }
+
+    /// Half the distance from each centre to its nearest other centre.
+    fn update_half_sep(&mut self, k: usize, centers: &[[f64; 3]]) {
+        for j in 0..k {
+            let mut m = f64::INFINITY;
+            for jj in 0..k {
+                if jj != j {
+                    m = m.min(d2(&centers[j], &centers[jj]));
+                }
+            }
+            self.half_sep[j] = if k > 1 { 0.5 * m.sqrt() } else { f64::INFINITY };
+        }
+    }
+
+    /// Hamerly's step for point i: loosen its bounds by the centre moves, and reassign it only
+    /// when they no longer prove its centre. Whether it changed centre.
+    #[inline]
+    fn hamerly_point(&mut self, i: usize, pts: &[[f64; 3]], w: f64, k: usize, centers: &[[f64; 3]], mv: &Moves) -> bool {
+        let a = self.assign[i] as usize;
+        self.upper[i] += self.moved[a];
+        self.lower[i] -= if a == mv.arg_max { mv.second_move } else { mv.max_move };
+        let bound = self.half_sep[a].max(self.lower[i]);
+        if self.upper[i] <= bound {
+            return false;
+        }
+        let p = pts[i];
+        self.upper[i] = d2(&p, &centers[a]).sqrt();
+        if self.upper[i] <= bound {
+            return false;
+        }
+        let (b, u, l) = nearest_two(&p, &centers[..k]);
+        self.upper[i] = u;
+        self.lower[i] = l;
+        if b != a {
+            self.move_point(a, b, &p, w);
+            self.assign[i] = b as u32;
+            return true;
+        }
+        false
+    }
+
     fn move_point(&mut self, from: usize, to: usize, p: &[f64; 3], w: f64) {
         add(&mut self.sums[from], p, -w);
         self.counts[from] -= w;
@@ -580,6 +529,15 @@ impl KMeans {
     pub fn assignment(&self, n: usize) -> &[u32] {
         &self.assign[..n]
     }
+}
+
+/// How the centres moved in one Lloyd step (Hamerly's bound updates need the largest two).
+#[derive(Debug, Clone, Copy)]
+struct Moves {
+    shift2: f64,
+    max_move: f64,
+    arg_max: usize,
+    second_move: f64,
 }
 
 /// Relative tolerance of the centre-shift stopping rule (scikit-learn's default `tol`).
