@@ -134,10 +134,15 @@ fn hash(key: u64, bits: u32) -> usize {
 const MIN_TABLE_BITS: u32 = 12;
 
 impl Dbscan {
-    /// Sized for `capacity` points (at most that many cells; the hash table grows as a run needs
-    /// it, up to 16 slots per point).
+    /// Sized for `capacity` points (at most that many cells). The hash table grows as a run
+    /// needs it, kept at load ≤ 1/8 up to 2^20 slots (12 MiB) and never above 1/2: at least
+    /// two slots per point.
     pub fn new(capacity: usize) -> Dbscan {
-        let table = (16 * capacity.max(1)).next_power_of_two().max(1 << MIN_TABLE_BITS);
+        let cap = capacity.max(1);
+        let table = (2 * cap)
+            .next_power_of_two()
+            .max((16 * cap).next_power_of_two().min(1 << 20))
+            .max(1 << MIN_TABLE_BITS);
         Dbscan {
             capacity,
             cell_of: vec![0; capacity],
@@ -889,6 +894,32 @@ mod tests {
         // ... but coordinates beyond the grid's range at this eps are refused, not wrapped.
         let far = [[0.0f32; 3], [1.0e5, 0.0, 0.0]];
         assert_eq!(db.run(&far, 0.01, 2, &mut l, &mut c), Err(DbscanError::OutOfRange { index: 1 }));
+    }
+
+    #[test]
+    fn every_point_in_its_own_cell_grows_the_table_and_stays_exact() {
+        // 70 000 points 2 eps apart on a lattice: as many cells as points (the table doubles
+        // from 4096 slots to 2^20), all noise; then a pair within eps among them is found.
+        let n = 70_000;
+        let mut pts: Vec<[f32; 3]> = (0..n).map(|i| [(i % 50) as f32 * 0.02, ((i / 50) % 50) as f32 * 0.02, (i / 2500) as f32 * 0.02]).collect();
+        let mut db = Dbscan::new(n);
+        let (mut l, mut c) = (vec![0; n], vec![false; n]);
+        let s = db.run(&pts, 0.01, 2, &mut l, &mut c).unwrap();
+        assert_eq!((s.clusters, s.core, s.noise), (0, 0, n));
+        assert_eq!(db.cell_ranges().count(), n);
+        pts[1] = [0.005, 0.0, 0.0]; // now within eps of point 0
+        let s = db.run(&pts, 0.01, 2, &mut l, &mut c).unwrap();
+        assert_eq!((s.clusters, s.core, s.noise), (1, 2, n - 2));
+        assert_eq!(l[0], l[1]);
+        // Queries after the run see the new grid (and a small run after a large one).
+        assert_eq!(db.nearest(&[0.02, 0.02, 0.0], |_| true, 4).map(|h| h.0), Some(51));
+        let small = [[1.0f32, 1.0, 1.0], [1.001, 1.0, 1.0]];
+        let s = db.run(&small, 0.01, 2, &mut l, &mut c).unwrap();
+        assert_eq!((s.clusters, s.core), (1, 2));
+        let mut seen = Vec::new();
+        db.for_each_within(&[1.0, 1.0, 1.0], 0.005, |i, _| seen.push(i));
+        seen.sort();
+        assert_eq!(seen, vec![0, 1]);
     }
 
     #[test]
