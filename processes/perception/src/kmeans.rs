@@ -58,8 +58,6 @@ pub struct KMeans {
     lower: Vec<f64>,
     closest_d2: Vec<f64>,
     prefix: Vec<f64>,
-    cand_d2: Vec<f64>,
-    best_d2: Vec<f64>,
     sums: Vec<[f64; 3]>,
     counts: Vec<f64>,
     ones: Vec<f64>,
@@ -88,8 +86,6 @@ impl KMeans {
             lower: vec![0.0; capacity],
             closest_d2: vec![0.0; capacity],
             prefix: vec![0.0; capacity],
-            cand_d2: vec![0.0; capacity],
-            best_d2: vec![0.0; capacity],
             sums: vec![[0.0; 3]; max_k],
             counts: vec![0.0; max_k],
             ones: vec![1.0; capacity],
@@ -124,7 +120,9 @@ impl KMeans {
                 let target = rng.uniform() * potential_now;
                 let idx = self.prefix[..n].partition_point(|&v| v <= target).min(n - 1);
                 let cand = pts[idx];
-                // Four partial sums break the add dependency chain (the loop is latency-bound).
+                // Potential with this candidate added (nothing stored: only the winner's
+                // distances are folded in below). Four partial sums break the add dependency
+                // chain (the loop is latency-bound).
                 let mut pot = [0.0f64; 4];
                 let chunks = n / 4 * 4;
                 let mut i = 0;
@@ -132,28 +130,29 @@ impl KMeans {
                     for l in 0..4 {
                         let d = d2(&pts[i + l], &cand);
                         let c = self.closest_d2[i + l];
-                        let m = if d < c { d } else { c };
-                        self.cand_d2[i + l] = m;
-                        pot[l] += m * w[i + l];
+                        pot[l] += (if d < c { d } else { c }) * w[i + l];
                     }
                     i += 4;
                 }
                 for t in chunks..n {
                     let d = d2(&pts[t], &cand);
                     let c = self.closest_d2[t];
-                    let m = if d < c { d } else { c };
-                    self.cand_d2[t] = m;
-                    pot[t % 4] += m * w[t];
+                    pot[t % 4] += (if d < c { d } else { c }) * w[t];
                 }
                 let pot = (pot[0] + pot[1]) + (pot[2] + pot[3]);
                 if pot < best_pot {
                     best_pot = pot;
                     best_idx = idx;
-                    self.best_d2[..n].copy_from_slice(&self.cand_d2[..n]);
                 }
             }
             centers[c] = pts[best_idx];
-            self.closest_d2[..n].copy_from_slice(&self.best_d2[..n]);
+            let best = pts[best_idx];
+            for (cd, p) in self.closest_d2[..n].iter_mut().zip(pts) {
+                let d = d2(p, &best);
+                if d < *cd {
+                    *cd = d;
+                }
+            }
         }
     }
 
@@ -493,7 +492,7 @@ impl KMeans {
 
     /// Hamerly's step for point i: loosen its bounds by the centre moves, and reassign it only
     /// when they no longer prove its centre. Whether it changed centre.
-    #[inline]
+    #[inline(always)]
     fn hamerly_point(&mut self, i: usize, pts: &[[f64; 3]], w: f64, k: usize, centers: &[[f64; 3]], mv: &Moves) -> bool {
         let a = self.assign[i] as usize;
         self.upper[i] += self.moved[a];
