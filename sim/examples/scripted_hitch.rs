@@ -4,8 +4,11 @@
 //! NOPULL=1 skips the pull test; CROSSED=1 uses the crossed initial stratum; HOLE=m, DRESS=m,
 //! FIRST=arc,rho,alpha_deg, PULL_ALPHA_DEG (turn load), PULL_OFF (standing-part grasp offset),
 //! TABLE_MU (pull-test table friction; negative keeps it), PULL_DIST override the world's hole
-//! height and the plan's / pull test's parameters (for calibration); TURN=arc1,deg1,arc2,deg2
-//! and THROUGH=lag_m switch on the experimental turn-first lay and pull-through dress.
+//! height and the plan's / pull test's parameters (for calibration); TURN=arc1,deg1,arc2,deg2,...
+//! and THROUGH=lag_m switch on the experimental turn-first lay and pull-through dress
+//! (THROUGH_MAX=m its limit, TANGENT=1 pulls along the wrap instead of radially out);
+//! ROPE_LEN=m, SEGS=n override the rope; TUCK_PAST=deg the tuck; EXIT_OVER=rho,z the end's lifted exit; PULL_RADIAL=1 pulls the
+//! standing part radially away from the pole instead of along the rope.
 use hitch_sim::scripted::{ExecParams, Executor, HalfHitchPlan};
 use hitch_sim::world::World;
 use rt_config::SimConfig;
@@ -21,6 +24,12 @@ fn main() {
     if let Some(h) = std::env::var("HOLE").ok().and_then(|v| v.parse().ok()) {
         cfg.hole_height_m = h;
     }
+    if let Some(l) = std::env::var("ROPE_LEN").ok().and_then(|v| v.parse().ok()) {
+        cfg.rope_length_m = l;
+    }
+    if let Some(n) = std::env::var("SEGS").ok().and_then(|v| v.parse().ok()) {
+        cfg.rope_segments = n;
+    }
     let mut w = World::new(&cfg, seed, 1.0).expect("world");
     let mut plan = HalfHitchPlan::default();
     if let Some(d) = std::env::var("FIRST").ok() {
@@ -29,13 +38,25 @@ fn main() {
         plan.first_place = (v[1], v[2].to_radians());
     }
     if let Some(d) = std::env::var("TURN").ok() {
-        // TURN=arc1,alpha1_deg,arc2,alpha2_deg
+        // TURN=arc1,alpha1_deg,arc2,alpha2_deg,... (any number of points)
         let v: Vec<f64> = d.split(',').map(|x| x.parse().unwrap()).collect();
-        plan.lay_turn = Some([(v[0], v[1].to_radians()), (v[2], v[3].to_radians())]);
+        let pts: Vec<(f64, f64)> = v.chunks(2).map(|c| (c[0], c[1].to_radians())).collect();
+        plan.lay_turn = Some(Box::leak(pts.into_boxed_slice()));
     }
     if let Some(l) = std::env::var("THROUGH").ok().and_then(|v| v.parse().ok()) {
         // THROUGH=lag_m: pull the end through until the grasp lags this much
         plan.pull_through_lag_m = Some(l);
+    }
+    if let Some(d) = std::env::var("TUCK_PAST").ok().and_then(|v| v.parse::<f64>().ok()) {
+        plan.tuck_past_rad = d.to_radians();
+    }
+    if let Some(d) = std::env::var("EXIT_OVER").ok() {
+        let v: Vec<f64> = d.split(',').map(|x| x.parse().unwrap()).collect();
+        plan.exit_over = Some((v[0], v[1]));
+    }
+    plan.pull_through_tangent = std::env::var_os("TANGENT").is_some();
+    if let Some(d) = std::env::var("THROUGH_MAX").ok().and_then(|v| v.parse().ok()) {
+        plan.pull_through_max_m = d;
     }
     if let Some(d) = std::env::var("DRESS").ok().and_then(|v| v.parse().ok()) {
         plan.dress_m = d;
@@ -128,12 +149,13 @@ fn main() {
                 None => def.table_friction,
             },
             distance_m: env("PULL_DIST", def.distance_m),
+            standing_radial: std::env::var_os("PULL_RADIAL").is_some(),
             ..def
         };
         let t1 = std::time::Instant::now();
         let f = plan.frame_with_sense(&w, out.sense);
         let r = hitch_sim::hitch_test::pull_test(&mut w, &mut ex, &f, &p).expect("pull");
         eprintln!("pull test {:.1} s wall", t1.elapsed().as_secs_f64());
-        println!("PULL holds {} {:?} seg {:?} pulled {:.3} slipped {} lag {:.4} end_move {:.4} w {:.2}/{:.2}/{:.2} hh {}/{} minseg {:.4}", r.holds, r.reasons, r.grasped_segment, r.pulled_m, r.slipped, r.max_lag_m, r.end_move_m, r.winding_before, r.winding_loaded, r.winding_after, r.half_hitch_loaded, r.half_hitch_after, r.min_segment_distance_m);
+        println!("PULL holds {} {:?} seg {:?} pulled {:.3} slipped {} lag {:.4} end_move {:.4} w {:.2}/{:.2}/{:.2} hh {}/{} minseg {:.4} tail {:?}", r.holds, r.reasons, r.grasped_segment, r.pulled_m, r.slipped, r.max_lag_m, r.end_move_m, r.winding_before, r.winding_loaded, r.winding_after, r.half_hitch_loaded, r.half_hitch_after, r.min_segment_distance_m, r.tail_m);
     }
 }

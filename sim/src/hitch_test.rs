@@ -49,6 +49,9 @@ pub struct PullTest {
     pub max_end_move_m: f64,
     pub max_winding_change: f64,
     pub min_taut_lag_m: f64,
+    /// [`Load::StandingPart`] only: pull radially away from the pole (hitch.md's wording)
+    /// instead of away from the turn along the rope.
+    pub standing_radial: bool,
 }
 
 impl Default for PullTest {
@@ -63,6 +66,7 @@ impl Default for PullTest {
             max_end_move_m: 0.02,
             max_winding_change: 0.25,
             min_taut_lag_m: 0.003,
+            standing_radial: false,
         }
     }
 }
@@ -84,6 +88,9 @@ pub struct PullReport {
     pub winding_after: f64,
     pub half_hitch_loaded: bool,
     pub half_hitch_after: bool,
+    /// The checker's tail (nip to end) before, under load and after, m: how much rope came
+    /// through the nip, apart from the tail swinging (None: no half hitch then).
+    pub tail_m: [Option<f64>; 3],
     pub min_segment_distance_m: f64,
 }
 
@@ -126,7 +133,7 @@ pub fn pull_test(w: &mut World, ex: &mut Executor, f: &PoleFrame, p: &PullTest) 
             }
             let g = mid(k);
             let e = mid(entry.min(n_seg - 1));
-            let (dx, dy) = (g.x - e.x, g.y - e.y);
+            let (dx, dy) = if p.standing_radial { (g.x - f.centre[0], g.y - f.centre[1]) } else { (g.x - e.x, g.y - e.y) };
             let n = dx.hypot(dy).max(1e-9);
             (g, (dx / n, dy / n))
         }
@@ -222,6 +229,7 @@ pub fn pull_test(w: &mut World, ex: &mut Executor, f: &PoleFrame, p: &PullTest) 
         winding_after: after.winding_turns,
         half_hitch_loaded: loaded.half_hitch,
         half_hitch_after: after.half_hitch,
+        tail_m: [before.tail_m, loaded.tail_m, after.tail_m],
         min_segment_distance_m: min_seg,
     })
 }

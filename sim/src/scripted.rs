@@ -313,13 +313,21 @@ pub struct HalfHitchPlan {
     /// Experimental, off by default (docs/sim.md, "Pull test": tried, not yet working): lay the
     /// turn from the hole first instead of action 1's straight standing part. Each (arc from
     /// the hole, α) carries that rope point round against the pole to α, so the standing side
-    /// is short and the rope's bulk ends up beyond the turn, in the tail.
-    pub lay_turn: Option<[(f64, f64); 2]>,
+    /// is short and the rope's bulk ends up beyond the turn, in the tail. Any number of points;
+    /// actions 2–3 are skipped where the end is already that far round.
+    pub lay_turn: Option<&'static [(f64, f64)]>,
     /// Experimental, off by default: instead of the fixed dress, pull the end out (at the dress
     /// speed) until the grasp lags this much (the tail has come through the nip and the turn is
     /// loaded) or `pull_through_max_m`. Used only while `dress_m > 0`.
     pub pull_through_lag_m: Option<f64>,
     pub pull_through_max_m: f64,
+    /// Pull through along the wrap direction (tangent to the pole at the end) instead of
+    /// radially out.
+    pub pull_through_tangent: bool,
+    /// Experimental, off by default: after the tuck, lift the end to this height (m) and carry it
+    /// radially out to this radius (m) over whatever standing part lies between (so the end
+    /// leaves the nip over the first turn rather than under it again).
+    pub exit_over: Option<(f64, f64)>,
     /// +1 counter-clockwise seen from above, −1 clockwise; None: the side the free rope lies on.
     pub sense: Option<f64>,
 }
@@ -341,6 +349,8 @@ impl Default for HalfHitchPlan {
             lay_turn: None,
             pull_through_lag_m: None,
             pull_through_max_m: 0.5,
+            pull_through_tangent: false,
+            exit_over: None,
             sense: None,
         }
     }
@@ -451,7 +461,7 @@ impl HalfHitchPlan {
         let _ = start_r;
         if let Some(turn) = self.lay_turn {
             // 1'. The turn from the hole, against the pole.
-            for (arc, a) in turn {
+            for &(arc, a) in turn {
                 all_held &= self.carry(w, ex, &f, arc, &[(hug + 0.004, a, z_lift)])?;
                 after(n, w);
                 n += 1;
@@ -468,6 +478,11 @@ impl HalfHitchPlan {
         let three_q = self.variant == TieVariant::ThreeQuarter;
         let a_end = if three_q { 0.75 * TAU - 0.3 } else { self.wrap_end_rad };
         for a in [self.wrap_half_rad, a_end] {
+            // A turn laid from the hole may already have brought the end this far round.
+            let a_now = polar_centreline(w, &f).last().map(|p| p.1).unwrap_or(0.0);
+            if self.lay_turn.is_some() && a_now > a - 0.2 {
+                continue;
+            }
             all_held &= self.carry_end(w, ex, &f, &[(wr, a, z_lift)])?;
             after(n, w);
             n += 1;
@@ -475,7 +490,14 @@ impl HalfHitchPlan {
         // 4. The tuck (or its negative control).
         let a_in = self.tuck_in_rad;
         let path: Vec<(f64, f64, f64)> = match self.variant {
-            TieVariant::HalfHitch => vec![(hug + 0.01, a_in, r), (hug, TAU, r), (hug, TAU + self.tuck_past_rad, r)],
+            TieVariant::HalfHitch => {
+                let mut p = vec![(hug + 0.01, a_in, r), (hug, TAU, r), (hug, TAU + self.tuck_past_rad, r)];
+                if let Some((rho, z)) = self.exit_over {
+                    p.push((hug, TAU + self.tuck_past_rad, z));
+                    p.push((rho, TAU + self.tuck_past_rad, z));
+                }
+                p
+            }
             TieVariant::EndOver => {
                 // High enough that the rope trailing the end drapes over the standing part too.
                 let over = lay.hole_height_m + 0.06;
@@ -495,6 +517,7 @@ impl HalfHitchPlan {
             ex.params.speed_m_s = 0.03;
             let dir = f.xy(1.0, a_e);
             let dir = [dir[0] - f.centre[0], dir[1] - f.centre[1]];
+            let dir = if self.pull_through_tangent { [-dir[1] * f.sense, dir[0] * f.sense] } else { dir };
             let end_arc = w.rope().length_m - 0.5 * w.rope().segment_m();
             let (held, pulled) = ex.pull_until_taut(w, end_arc, dir, self.pull_through_max_m, lag)?;
             pulled_through = pulled;
