@@ -8,7 +8,9 @@
 //! and THROUGH=lag_m switch on the experimental turn-first lay and pull-through dress
 //! (THROUGH_MAX=m its limit, TANGENT=1 pulls along the wrap instead of radially out);
 //! ROPE_LEN=m, SEGS=n override the rope; TUCK_PAST=deg the tuck; EXIT_OVER=rho,z the end's lifted exit; PULL_RADIAL=1 pulls the
-//! standing part radially away from the pole instead of along the rope.
+//! standing part radially away from the pole instead of along the rope. STIFF=iterations: stiff
+//! rope–rope contact (`PhysicsOptions`), ROPE_MU=mu the rope's friction; HUG=m the tuck's clearance from the pole; TAIL_SLIP=m judges slip by
+//! the tail drawn through the nip instead of the end's displacement.
 use hitch_sim::scripted::{ExecParams, Executor, HalfHitchPlan};
 use hitch_sim::world::World;
 use rt_config::SimConfig;
@@ -30,7 +32,18 @@ fn main() {
     if let Some(n) = std::env::var("SEGS").ok().and_then(|v| v.parse().ok()) {
         cfg.rope_segments = n;
     }
-    let mut w = World::new(&cfg, seed, 1.0).expect("world");
+    let mut phys = hitch_sim::world::PhysicsOptions::default();
+    if let Some(n) = std::env::var("STIFF").ok().and_then(|v| v.parse().ok()) {
+        // STIFF=iterations: stiff rope–rope contact only, that many CG iterations
+        phys.stiff_rope_rope = true;
+        phys.iterations = n;
+    }
+    phys.rope_friction = std::env::var("ROPE_MU").ok().and_then(|v| v.parse().ok());
+    let mut w = World::new_with(&cfg, seed, 1.0, &phys).expect("world");
+    if std::env::var_os("SHOWSOL").is_some() {
+        let m = w.model();
+        eprintln!("geom solref {:?}\n solimp {:?}\n friction {:?}", &m.geom_solref()[..6], &m.geom_solimp()[..15], &m.geom_friction()[..9]);
+    }
     let mut plan = HalfHitchPlan::default();
     if let Some(d) = std::env::var("FIRST").ok() {
         let v: Vec<f64> = d.split(',').map(|x| x.parse().unwrap()).collect();
@@ -53,6 +66,9 @@ fn main() {
     if let Some(d) = std::env::var("EXIT_OVER").ok() {
         let v: Vec<f64> = d.split(',').map(|x| x.parse().unwrap()).collect();
         plan.exit_over = Some((v[0], v[1]));
+    }
+    if let Some(d) = std::env::var("HUG").ok().and_then(|v| v.parse().ok()) {
+        plan.hug_clearance_m = d;
     }
     plan.pull_through_tangent = std::env::var_os("TANGENT").is_some();
     if let Some(d) = std::env::var("THROUGH_MAX").ok().and_then(|v| v.parse().ok()) {
@@ -150,6 +166,7 @@ fn main() {
             },
             distance_m: env("PULL_DIST", def.distance_m),
             standing_radial: std::env::var_os("PULL_RADIAL").is_some(),
+            max_tail_slip_m: std::env::var("TAIL_SLIP").ok().and_then(|v| v.parse().ok()),
             ..def
         };
         let t1 = std::time::Instant::now();

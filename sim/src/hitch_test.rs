@@ -52,6 +52,10 @@ pub struct PullTest {
     /// [`Load::StandingPart`] only: pull radially away from the pole (hitch.md's wording)
     /// instead of away from the turn along the rope.
     pub standing_radial: bool,
+    /// When set, slip is judged by the rope drawn through the nip (the checker's tail before
+    /// minus its least value under load or after) instead of by the end's displacement
+    /// (`max_end_move_m`, the wrong gauge for a long tail that swings), m.
+    pub max_tail_slip_m: Option<f64>,
 }
 
 impl Default for PullTest {
@@ -67,7 +71,17 @@ impl Default for PullTest {
             max_winding_change: 0.25,
             min_taut_lag_m: 0.003,
             standing_radial: false,
+            max_tail_slip_m: None,
         }
+    }
+}
+
+impl PullTest {
+    /// The pull test for the snug tie (docs/sim.md, "Fourth round"): the turn grasped half a
+    /// turn round and pulled radially 6 cm ([`Load::Turn`]; with a snug turn the standing-part
+    /// grasp lands on the hole leg), slip judged by the rope drawn through the nip (≤ 2 cm).
+    pub fn snug() -> Self {
+        PullTest { load: Load::Turn { alpha_rad: std::f64::consts::PI }, max_tail_slip_m: Some(0.02), ..PullTest::default() }
     }
 }
 
@@ -91,6 +105,8 @@ pub struct PullReport {
     /// The checker's tail (nip to end) before, under load and after, m: how much rope came
     /// through the nip, apart from the tail swinging (None: no half hitch then).
     pub tail_m: [Option<f64>; 3],
+    /// Rope drawn through the nip: tail before minus its least value under load or after, m.
+    pub tail_slip_m: Option<f64>,
     pub min_segment_distance_m: f64,
 }
 
@@ -207,8 +223,21 @@ pub fn pull_test(w: &mut World, ex: &mut Executor, f: &PoleFrame, p: &PullTest) 
     if dw >= p.max_winding_change {
         reasons.push(format!("winding changed {dw:.2} turns"));
     }
-    if end_move > p.max_end_move_m {
-        reasons.push(format!("the end moved {:.3} m", end_move));
+    let tail_slip = match (before.tail_m, loaded.tail_m, after.tail_m) {
+        (Some(b), Some(l), Some(a)) => Some(b - l.min(a)),
+        _ => None,
+    };
+    match p.max_tail_slip_m {
+        None => {
+            if end_move > p.max_end_move_m {
+                reasons.push(format!("the end moved {:.3} m", end_move));
+            }
+        }
+        Some(max) => match tail_slip {
+            Some(s) if s <= max => {}
+            Some(s) => reasons.push(format!("{s:.3} m of rope came through the nip")),
+            None => reasons.push("no tail to measure".into()),
+        },
     }
     if !(slipped || max_lag >= p.min_taut_lag_m) {
         reasons.push(format!("the rope slid instead of going taut (grasp lag ≤ {max_lag:.4} m)"));
@@ -230,6 +259,7 @@ pub fn pull_test(w: &mut World, ex: &mut Executor, f: &PoleFrame, p: &PullTest) 
         half_hitch_loaded: loaded.half_hitch,
         half_hitch_after: after.half_hitch,
         tail_m: [before.tail_m, loaded.tail_m, after.tail_m],
+        tail_slip_m: tail_slip,
         min_segment_distance_m: min_seg,
     })
 }

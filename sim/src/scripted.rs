@@ -356,6 +356,26 @@ impl Default for HalfHitchPlan {
     }
 }
 
+impl HalfHitchPlan {
+    /// The fourth round's snug half hitch (docs/sim.md, "Fourth round"; not the default): for a
+    /// 0.5 m rope with the hole at 18 mm on [`crate::world::PhysicsOptions::snug`]. A 5 cm hole
+    /// leg placed 9 cm out, the end tucked under the hole leg and carried 150° on past it round
+    /// the pole (more wrap for the capstan), lifted 5 cm and carried out to 14 cm over the
+    /// first turn, then pulled through along the wrap until the grasp lags 6 mm (≤ 10 cm).
+    pub fn snug() -> Self {
+        HalfHitchPlan {
+            standing_m: 0.05,
+            first_place: (0.09, 0.0),
+            tuck_past_rad: 150f64.to_radians(),
+            exit_over: Some((0.14, 0.05)),
+            pull_through_lag_m: Some(0.006),
+            pull_through_max_m: 0.10,
+            pull_through_tangent: true,
+            ..HalfHitchPlan::default()
+        }
+    }
+}
+
 /// What a scripted tie did.
 #[derive(Debug, Clone, Copy)]
 pub struct TieOutcome {

@@ -138,11 +138,54 @@ pub const TIMESTEP_S: f64 = 0.002;
 pub const VIEW_CENTRE: [f64; 2] = [0.71, 0.10];
 pub const VIEW_HALF_M: [f64; 2] = [0.44, 0.32];
 
+/// Contact and solver options of the scene beyond `SimConfig` (experimental, docs/sim.md
+/// "Fourth round"); the default is the world as built.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PhysicsOptions {
+    /// Stiff rope–rope contact only: the cable geoms get the stiff solref/solimp (0.005 1;
+    /// 0.99 0.999 0.001) and the table and pole MuJoCo's soft defaults (0.02 1; 0.9 0.95 0.001),
+    /// so by the solmix average (equal weights) rope–table and rope–pole contacts are exactly as
+    /// in the default world and only rope–rope contacts become stiff.
+    pub stiff_rope_rope: bool,
+    /// CG iterations (default 15).
+    pub iterations: usize,
+    /// Rope geom friction override (rope–rope = this; rope–pole = max(this, 0.9); rope–table =
+    /// this unless a pull test overrides the table).
+    pub rope_friction: Option<f64>,
+}
+
+impl Default for PhysicsOptions {
+    fn default() -> Self {
+        PhysicsOptions { stiff_rope_rope: false, iterations: 15, rope_friction: None }
+    }
+}
+
+impl PhysicsOptions {
+    /// [`PhysicsOptions::stiff_rope_rope`] with the rope's friction at 1.0 (nylon on nylon
+    /// 0.8–1.0): the physics of the snug tie (`HalfHitchPlan::snug`).
+    pub fn snug() -> Self {
+        PhysicsOptions { rope_friction: Some(1.0), ..PhysicsOptions::stiff_rope_rope() }
+    }
+
+    /// The fourth round's snug-tie physics: stiff rope–rope contact, 100 CG iterations.
+    pub fn stiff_rope_rope() -> Self {
+        PhysicsOptions { stiff_rope_rope: true, iterations: 100, rope_friction: None }
+    }
+}
+
 impl World {
     /// Builds the scene for `cfg` and `seed`, and lets the rope settle for `settle_s`.
     pub fn new(cfg: &SimConfig, seed: u64, settle_s: f64) -> Result<World, WorldError> {
+        World::new_with(cfg, seed, settle_s, &PhysicsOptions::default())
+    }
+
+    /// [`World::new`] with non-default contact/solver options.
+    pub fn new_with(cfg: &SimConfig, seed: u64, settle_s: f64, phys: &PhysicsOptions) -> Result<World, WorldError> {
         load_plugins(&cfg.mujoco_plugin_dir)?;
-        let rope = RopeParams::from_config(cfg);
+        let mut rope = RopeParams::from_config(cfg);
+        if let Some(mu) = phys.rope_friction {
+            rope.friction = mu;
+        }
         let mut rng = SplitMix64::new(seed ^ 0x5eed_0f_c311);
         let jitter = |rng: &mut SplitMix64| (rng.uniform() * 2.0 - 1.0) * cfg.pole_jitter_m;
         let layout = Layout {
@@ -159,7 +202,7 @@ impl World {
             s => s,
         };
         let vertices = initial_centreline(&rope, &layout, stratum, &mut rng).ok_or(WorldError::NoInitialState(seed))?;
-        let xml = scene_xml(&rope, &layout, &vertices);
+        let xml = scene_xml(&rope, &layout, &vertices, phys);
         let model = Arc::new(MjModel::from_xml_string(&xml).map_err(|e| WorldError::Model(e.to_string()))?);
         let data = MjData::new(model.clone());
         let body = |name: &str| model.name_to_id(MjtObjBase::mjOBJ_BODY, name);
@@ -591,7 +634,7 @@ fn segments_cross_2d(a: [f64; 3], b: [f64; 3], c: [f64; 3], d: [f64; 3]) -> bool
     o1 * o2 < 0.0 && o3 * o4 < 0.0
 }
 
-fn scene_xml(rope: &RopeParams, lay: &Layout, vertices: &[[f64; 3]]) -> String {
+fn scene_xml(rope: &RopeParams, lay: &Layout, vertices: &[[f64; 3]], phys: &PhysicsOptions) -> String {
     let r = rope.diameter_m / 2.0;
     let seg_mass = rope.mass_per_m_kg * rope.segment_m();
     let seg_vol = std::f64::consts::PI * r * r * rope.segment_m();
@@ -617,12 +660,12 @@ fn scene_xml(rope: &RopeParams, lay: &Layout, vertices: &[[f64; 3]]) -> String {
         r#"<mujoco model="robohitch_cell">
   <extension><plugin plugin="mujoco.elasticity.cable"/></extension>
   <compiler autolimits="true"/>
-  <option timestep="{TIMESTEP_S}" integrator="implicitfast" solver="CG" iterations="15" tolerance="1e-6" cone="elliptic" jacobian="sparse">
+  <option timestep="{TIMESTEP_S}" integrator="implicitfast" solver="CG" iterations="{iters}" tolerance="1e-6" cone="elliptic" jacobian="sparse">
     <flag sleep="enable"/>
   </option>
   <size memory="64M"/>
   <default>
-    <geom solref="0.005 1" solimp="0.99 0.999 0.001" condim="3"/>
+    <geom solref="{dsolref}" solimp="{dsolimp}" condim="3"/>
   </default>
   <worldbody>
     <geom name="table" type="box" pos="0.65 0 -0.02" size="0.6 0.7 0.02" friction="{tf} 0.005 0.0001"/>
@@ -637,7 +680,7 @@ fn scene_xml(rope: &RopeParams, lay: &Layout, vertices: &[[f64; 3]]) -> String {
         <config key="vmax" value="0"/>
       </plugin>
       <joint kind="main" damping="{damp}" armature="0.00001"/>
-      <geom type="capsule" size="{r}" density="{density}" friction="{rf} 0.005 0.0001" rgba="0.15 0.35 0.85 1"/>
+      <geom type="capsule" size="{r}" density="{density}" friction="{rf} 0.005 0.0001"{rope_sol} rgba="0.15 0.35 0.85 1"/>
     </composite>
   </worldbody>
   <contact>
@@ -653,6 +696,10 @@ fn scene_xml(rope: &RopeParams, lay: &Layout, vertices: &[[f64; 3]]) -> String {
         bend = rope.bend_pa,
         damp = rope.damping,
         rf = rope.friction,
+        iters = phys.iterations,
+        dsolref = if phys.stiff_rope_rope { "0.02 1" } else { "0.005 1" },
+        dsolimp = if phys.stiff_rope_rope { "0.9 0.95 0.001" } else { "0.99 0.999 0.001" },
+        rope_sol = if phys.stiff_rope_rope { r#" solref="0.005 1" solimp="0.99 0.999 0.001""# } else { "" },
     )
 }
 

@@ -89,3 +89,31 @@ fn a_scripted_half_hitch_holds_under_the_pull_test() {
     eprintln!("{p:?}");
     assert!(p.holds, "{:?}", p.reasons);
 }
+
+/// The fourth round's snug tie (docs/sim.md, "Fourth round"): 0.5 m rope, hole at 18 mm, stiff
+/// rope–rope contact with 100 CG iterations and rope friction 1.0 (`PhysicsOptions::snug`),
+/// `HalfHitchPlan::snug`, and the pull test judged by the rope drawn through the nip
+/// (`PullTest::snug`). Its tuck-skipped control must fail the same test.
+#[test]
+#[ignore = "closest yet, not passing: seed 1 goes taut (the grasp slips at its force limit), stays a half hitch under load and after, 1.7 cm through the nip, but the winding changes 0.27 turns (> 0.25, the 18 cm tail swings); seeds 2-4 draw 2.0-2.2 cm through, seed 5 8.5 cm, and the grip is sensitive to the pull-through (5.4 cm on seed 3 at 7.5 mm lag) (docs/sim.md, 'Fourth round'); fails after 32 s in the test profile"]
+fn a_snug_half_hitch_holds_under_the_pull_test() {
+    use hitch_sim::world::PhysicsOptions;
+    let mut c = cfg();
+    c.rope_length_m = 0.5;
+    c.hole_height_m = 0.018;
+    for (variant, must_hold) in [(TieVariant::HalfHitch, true), (TieVariant::TuckSkipped, false)] {
+        let mut world = World::new_with(&c, 1, 1.0, &PhysicsOptions::snug()).unwrap();
+        let plan = HalfHitchPlan { variant, ..HalfHitchPlan::snug() };
+        let mut ex = Executor::new([0.6, 0.0], ExecParams::default());
+        let out = plan.execute(&mut world, &mut ex).unwrap();
+        let r = diagram(&world);
+        assert_eq!(r.half_hitch, must_hold, "{variant:?}: {r:?}");
+        if must_hold {
+            assert!(out.all_held && ex.monitor.min_segment_distance_m > 0.8 * world.rope().diameter_m);
+        }
+        let f = plan.frame_with_sense(&world, out.sense);
+        let p = pull_test(&mut world, &mut ex, &f, &PullTest::snug()).unwrap();
+        eprintln!("{variant:?}: {p:?}");
+        assert_eq!(p.holds, must_hold, "{variant:?}: {:?}", p.reasons);
+    }
+}
