@@ -100,10 +100,11 @@ impl Executor {
         Ok(())
     }
 
-    /// Executes one action; returns whether the rope was held all the way to the place point.
-    pub fn run(&mut self, w: &mut World, a: &PickPlace) -> Result<bool, WorldError> {
+    /// Goes over the rope segment at arc length `arc_m` at hover height, descends onto it and
+    /// closes: (the grasped point, the tool yaw, whether the grasp took, slips so far).
+    fn grasp_at_arc(&mut self, w: &mut World, arc_m: f64) -> Result<(Point3<f64>, f64, bool, u64), WorldError> {
         let seg_m = w.rope().segment_m();
-        let k = ((a.pick_arc_m / seg_m).floor() as usize).min(w.rope().segments - 1);
+        let k = ((arc_m / seg_m).floor() as usize).min(w.rope().segments - 1);
         let (p0, p1) = w.segment_ends(k);
         let pick: Point3<f64> = nalgebra::center(&p0, &p1);
         let yaw = self.tcp.rotation.euler_angles().2;
@@ -112,8 +113,14 @@ impl Executor {
         self.move_to(w, &down(pick.x, pick.y, hover, yaw), false)?;
         self.move_to(w, &down(pick.x, pick.y, pick.z, yaw), false)?;
         self.step(w, true)?;
-        let held_at_start = matches!(w.grasp(), crate::world::GraspState::Holding { .. });
-        let slips_before = w.slips;
+        let held = matches!(w.grasp(), crate::world::GraspState::Holding { .. });
+        Ok((pick, yaw, held, w.slips))
+    }
+
+    /// Executes one action; returns whether the rope was held all the way to the place point.
+    pub fn run(&mut self, w: &mut World, a: &PickPlace) -> Result<bool, WorldError> {
+        let (pick, yaw, held_at_start, slips_before) = self.grasp_at_arc(w, a.pick_arc_m)?;
+        let hover = self.params.hover_z_m;
         self.move_to(w, &down(pick.x, pick.y, a.transport_z_m.max(pick.z), yaw), true)?;
         let total = a.via_xy_m.len() + 1;
         for (i, xy) in a.via_xy_m.iter().enumerate() {
@@ -148,18 +155,8 @@ impl Executor {
     /// pull is force-limited well inside the grasp's slip limit) or `max_m`; then lays it down
     /// and lets go. Returns (held all the way, distance pulled).
     pub fn pull_until_taut(&mut self, w: &mut World, pick_arc_m: f64, dir: [f64; 2], max_m: f64, lag_m: f64) -> Result<(bool, f64), WorldError> {
-        let seg_m = w.rope().segment_m();
-        let k = ((pick_arc_m / seg_m).floor() as usize).min(w.rope().segments - 1);
-        let (p0, p1) = w.segment_ends(k);
-        let pick: Point3<f64> = nalgebra::center(&p0, &p1);
-        let yaw = self.tcp.rotation.euler_angles().2;
+        let (pick, yaw, held_at_start, slips_before) = self.grasp_at_arc(w, pick_arc_m)?;
         let hover = self.params.hover_z_m;
-        self.move_to(w, &down(self.tcp.translation.x, self.tcp.translation.y, hover, yaw), false)?;
-        self.move_to(w, &down(pick.x, pick.y, hover, yaw), false)?;
-        self.move_to(w, &down(pick.x, pick.y, pick.z, yaw), false)?;
-        self.step(w, true)?;
-        let held_at_start = matches!(w.grasp(), crate::world::GraspState::Holding { .. });
-        let slips_before = w.slips;
         let n = dir[0].hypot(dir[1]).max(1e-12);
         let (ux, uy) = (dir[0] / n, dir[1] / n);
         let ds = self.params.speed_m_s * crate::world::TIMESTEP_S;
