@@ -44,7 +44,13 @@ pub enum DbscanError {
     NonFinite { index: usize },
     #[error("point {index} lies more than 2^20 grid cells (of eps/√3) from the origin: eps too small for the coordinates")]
     OutOfRange { index: usize },
+    #[error("the cloud has more neighbouring cell pairs than the {capacity} this instance holds (a volumetric cloud about one point per eps/√3 cell: eps too small or not a rope)")]
+    TooDense { capacity: usize },
 }
+
+/// Neighbour-list entries held per point of capacity: a rope cloud needs ~5, a volumetric cloud
+/// at one point per cell up to 125 (refused rather than grown on the hot path).
+const NBR_PER_POINT: usize = 32;
 
 #[derive(Debug, Clone, Copy)]
 struct Cell {
@@ -163,7 +169,7 @@ impl Dbscan {
             table_key: vec![EMPTY; table],
             table_val: vec![0; table],
             table_bits: MIN_TABLE_BITS,
-            nbr: Vec::with_capacity(capacity * 8),
+            nbr: Vec::with_capacity(capacity.max(1) * NBR_PER_POINT),
             nbr_start: Vec::with_capacity(capacity + 1),
             nbr_fwd: Vec::with_capacity(capacity),
             inv_side: 0.0,
@@ -344,7 +350,7 @@ impl Dbscan {
             cell.hi = hi;
         }
 
-        self.build_neighbours();
+        self.build_neighbours()?;
 
         // Core points (and the tight box of each cell's core points). Per cell first: neighbour
         // cells wholly within eps of the whole cell count for every point at once, those wholly
@@ -542,7 +548,7 @@ impl Dbscan {
     /// sorted by (x, y, z), so for each dx the five columns (x+dx, y−2..y+2) are one contiguous
     /// run of the sorted cells, and its start only moves forward as the cell does: five cursors,
     /// and a branch-free |dz| ≤ 2 filter over each run.
-    fn build_neighbours(&mut self) {
+    fn build_neighbours(&mut self) -> Result<(), DbscanError> {
         let ncells = self.cells.len();
         self.nbr.clear();
         self.nbr_start.clear();
@@ -579,9 +585,13 @@ impl Dbscan {
             // After itself the list ascends (runs in dx order, each ascending).
             let fwd = list[1..len].partition_point(|&t| (t as usize) < ci) + 1;
             self.nbr_fwd.push(self.nbr.len() as u32 + fwd as u32);
+            if self.nbr.len() + len > self.nbr.capacity() {
+                return Err(DbscanError::TooDense { capacity: self.nbr.capacity() });
+            }
             self.nbr.extend_from_slice(&list[..len]);
         }
         self.nbr_start.push(self.nbr.len() as u32);
+        Ok(())
     }
 
     /// Input indices of the last run's points in grid order: cells in (x, y, z) order, which is
@@ -920,6 +930,21 @@ mod tests {
         db.for_each_within(&[1.0, 1.0, 1.0], 0.005, |i, _| seen.push(i));
         seen.sort();
         assert_eq!(seen, vec![0, 1]);
+    }
+
+    #[test]
+    fn a_volumetric_cloud_too_dense_for_the_lists_is_refused_not_grown() {
+        // One point per cell in a solid 30³ block: 125 neighbours per cell, over the budget.
+        let side = 0.01 / 3f32.sqrt();
+        let pts: Vec<[f32; 3]> = (0..27_000)
+            .map(|i| [(i % 30) as f32 * side + side / 2.0, ((i / 30) % 30) as f32 * side + side / 2.0, (i / 900) as f32 * side + side / 2.0])
+            .collect();
+        let mut db = Dbscan::new(pts.len());
+        let (mut l, mut c) = (vec![0; pts.len()], vec![false; pts.len()]);
+        assert!(matches!(db.run(&pts, 0.01, 3, &mut l, &mut c), Err(DbscanError::TooDense { .. })));
+        // The instance is still usable for the next (ordinary) cloud.
+        let s = db.run(&[[0.0f32; 3], [0.001, 0.0, 0.0]], 0.01, 2, &mut l, &mut c).unwrap();
+        assert_eq!((s.clusters, s.core), (1, 2));
     }
 
     #[test]
