@@ -109,6 +109,29 @@ enum Cmd {
         #[arg(long)]
         diameter: f64,
     },
+    /// Record expert demonstrations in the simulated cell (docs/demos-format.md): each episode
+    /// seeded (SEED, SEED+1, …; uncrossed and crossed alternate), the expert's actions run through
+    /// the servo's RTDE client against the simulated controller in lock-step, observations
+    /// through the perception library. Writes DIR/manifest.json and DIR/episode_NNNN/.
+    Demos {
+        #[arg(long)]
+        episodes: u32,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value = "configs/sim.toml")]
+        config: PathBuf,
+        /// Episodes run in parallel (default: one per CPU).
+        #[arg(long)]
+        workers: Option<usize>,
+        /// Skip the pull test ("holds" is then not reported).
+        #[arg(long)]
+        no_pull: bool,
+        /// N_r, the number of rotation bins over [−90°, 90°].
+        #[arg(long, default_value_t = 9)]
+        rotation_bins: u32,
+    },
     /// Drive the arm directly (no process set).
     Servo {
         #[command(subcommand)]
@@ -301,6 +324,28 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             let _ = ctx.hist.flush();
             r?;
             Ok(ExitCode::SUCCESS)
+        }
+        Cmd::Demos { episodes, seed, out, config, workers, no_pull, rotation_bins } => {
+            let cfg = Config::load(&config)?;
+            anyhow::ensure!((1..=64).contains(&rotation_bins), "--rotation-bins must be 1..=64, not {rotation_bins}");
+            let mut d = hitch_demos::episode::DemoConfig::new(cfg.sim.clone(), cfg.perception.clone());
+            d.pull_test = !no_pull;
+            d.rotation_bins = rotation_bins;
+            let workers = workers.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
+            let t0 = std::time::Instant::now();
+            let progress = |done: u32, n: u32, formed: u32| {
+                let w = 30usize;
+                let filled = (done as usize * w) / n.max(1) as usize;
+                let el = t0.elapsed().as_secs_f64();
+                let eta = if done > 0 { el / done as f64 * (n - done) as f64 } else { 0.0 };
+                eprint!("\r[{}{}] {done}/{n} episodes, {formed} formed, {:.0} s elapsed, ~{:.0} s left ", "#".repeat(filled), ".".repeat(w - filled), el, eta);
+                if done == n {
+                    eprintln!();
+                }
+            };
+            let m = hitch_demos::episode::generate(&d, episodes, seed, &out, workers, &progress)?;
+            println!("{}", hitch_demos::report::summary(&m));
+            Ok(if m.errors.is_empty() { ExitCode::SUCCESS } else { ExitCode::from(1) })
         }
         Cmd::Check { centreline, pole, diameter } => {
             let arr = hitch_npy::read::<f32>(&centreline)?;

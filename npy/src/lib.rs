@@ -6,6 +6,8 @@ use std::io::{Read, Write};
 use std::path::{Path, PathBuf};
 use thiserror::Error;
 
+pub mod npz;
+
 #[derive(Debug, Error)]
 pub enum NpyError {
     #[error("{path}: {source}")]
@@ -89,8 +91,8 @@ fn header_bytes(descr: &str, shape: &[usize]) -> Vec<u8> {
     out
 }
 
-/// Writes `data` with `shape` to `path` (atomically: temp file + rename).
-pub fn write<T: Element>(path: &Path, shape: &[usize], data: &[T]) -> Result<(), NpyError> {
+/// The `.npy` bytes of `data` with `shape`; `path` is only used in messages.
+pub fn encode<T: Element>(path: &Path, shape: &[usize], data: &[T]) -> Result<Vec<u8>, NpyError> {
     let n: usize = shape.iter().product();
     if n != data.len() {
         return Err(NpyError::Shape {
@@ -104,6 +106,12 @@ pub fn write<T: Element>(path: &Path, shape: &[usize], data: &[T]) -> Result<(),
     for &v in data {
         v.write_le(&mut buf);
     }
+    Ok(buf)
+}
+
+/// Writes `data` with `shape` to `path` (atomically: temp file + rename).
+pub fn write<T: Element>(path: &Path, shape: &[usize], data: &[T]) -> Result<(), NpyError> {
+    let buf = encode(path, shape, data)?;
     let io = |source| NpyError::Io { path: path.to_path_buf(), source };
     let tmp = path.with_extension("npy.tmp");
     let mut f = std::fs::File::create(&tmp).map_err(io)?;

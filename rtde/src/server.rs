@@ -100,12 +100,16 @@ struct State {
     dashboard: VecDeque<DashboardCommand>,
     program: Option<String>,
     stats: ServerStats,
+    /// Input packages applied so far (every client): what a lock-step driver waits on.
+    inputs_applied: u64,
 }
 
 struct Shared {
     cfg: ServerConfig,
     state: Mutex<State>,
     cycle_cv: Condvar,
+    /// Notified after each applied input package.
+    input_cv: Condvar,
     stop: AtomicBool,
     next_conn: AtomicU64,
     open: AtomicUsize,
@@ -179,8 +183,10 @@ impl Server {
                 dashboard: VecDeque::new(),
                 program: None,
                 stats: ServerStats::default(),
+                inputs_applied: 0,
             }),
             cycle_cv: Condvar::new(),
+            input_cv: Condvar::new(),
             stop: AtomicBool::new(false),
             next_conn: AtomicU64::new(1),
             open: AtomicUsize::new(0),
@@ -215,6 +221,31 @@ impl Server {
         drop(st);
         self.shared.cycle_cv.notify_all();
         r
+    }
+
+    /// Input packages applied so far, from every client.
+    pub fn inputs_applied(&self) -> u64 {
+        self.shared.lock().inputs_applied
+    }
+
+    /// Waits until more than `n` input packages have been applied (or `timeout`); returns the
+    /// count then. A lock-step driver (sim time waits for the client: data generation, tests)
+    /// calls it after each [`Server::cycle`] so that every cycle's output is answered before
+    /// the next cycle runs, whatever the machine's load.
+    pub fn wait_inputs_beyond(&self, n: u64, timeout: Duration) -> u64 {
+        let deadline = std::time::Instant::now() + timeout;
+        let mut st = self.shared.lock();
+        while st.inputs_applied <= n && !self.shared.stop.load(Ordering::Relaxed) {
+            let left = deadline.saturating_duration_since(std::time::Instant::now());
+            if left.is_zero() {
+                break;
+            }
+            st = match self.shared.input_cv.wait_timeout(st, left) {
+                Ok((g, _)) => g,
+                Err(p) => p.into_inner().0,
+            };
+        }
+        st.inputs_applied
     }
 
     pub fn stats(&self) -> ServerStats {
@@ -573,6 +604,9 @@ fn apply_inputs(sh: &Shared, inputs: &[Vec<Slot>], recipe_id: u8, payload: &[u8]
         st.last_write_cycle[s.0 as usize] = cycle;
     }
     apply_masked_outputs(&mut st.table, slots);
+    st.inputs_applied += 1;
+    drop(st);
+    sh.input_cv.notify_all();
 }
 
 /// Digital outputs and the speed slider act on receipt through their masks, as on a controller

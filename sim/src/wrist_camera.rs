@@ -194,3 +194,34 @@ impl Drop for CameraThread {
 pub fn base_from_camera(model: &UrModel, q: &[f64; 6]) -> Isometry3<f64> {
     model.fk(q) * tcp_from_camera()
 }
+
+/// Renders the cell as the wrist camera sees it now, synchronously, into `m` (the demonstration
+/// recorder's path: the same scene, camera setup, noise and frame seed as [`CameraThread`]).
+#[allow(clippy::too_many_arguments)]
+pub fn render_into(
+    renderer: &mut Renderer,
+    scene: &mut Scene,
+    w: &World,
+    model: &UrModel,
+    q: &[f64; 6],
+    gripper_closed: bool,
+    background: Background,
+    noise: &DepthNoise,
+    seed: u64,
+    frame_index: u64,
+    m: &mut RgbdFrameV1,
+) -> Result<(), crate::camera::CameraError> {
+    build_scene(scene, w, model, q, gripper_closed, background);
+    let base = base_from_camera(model, q);
+    let mut setup = CameraSetup::l515_640x480(base);
+    setup.intrinsics = intrinsics();
+    m.header.t_capture_ns = rt_config::clock::monotonic_ns();
+    m.t_device_ns = (w.time_s() * 1e9) as u64;
+    m.width_px = IMAGE_WIDTH_PX as u32;
+    m.height_px = IMAGE_HEIGHT_PX as u32;
+    m.depth_unit_m = setup.depth_unit_m as f32;
+    m.flags = RgbdFrameV1::FLAG_POSE_VALID;
+    m.intrinsics = setup.intrinsics;
+    m.base_from_camera = pose_of(&base);
+    renderer.render(scene, &setup, noise, seed ^ frame_index, &mut m.rgb, &mut m.depth, None).map(|_| ())
+}

@@ -156,27 +156,39 @@ impl RobotLink {
     pub fn poll(&mut self) -> Result<bool, LinkError> {
         let fresh = self.client.receive_latest(&self.out, &mut self.vals)?;
         if fresh {
-            let v = &self.vals;
-            let f = |i: usize| if let Value::Double(x) = v[i] { x } else { f64::NAN };
-            let v6 = |i: usize| if let Value::Vector6d(x) = v[i] { x } else { [f64::NAN; 6] };
-            let i32_ = |i: usize| if let Value::Int32(x) = v[i] { x } else { 0 };
-            let u32_ = |i: usize| if let Value::Uint32(x) = v[i] { x } else { 0 };
-            self.state = RobotState {
-                t_controller_s: f(0),
-                q_rad: v6(1),
-                qd_rad_s: v6(2),
-                tcp_pose: v6(3),
-                robot_mode: i32_(4),
-                safety_mode: i32_(5),
-                runtime_state: u32_(6),
-                safety_status_bits: u32_(7),
-                program_running: i32_(8) == 1,
-                keepalive_echo: i32_(9),
-                digital_output_bits: if let Value::Uint64(x) = v[10] { x } else { 0 },
-                t_received_ns: rt_config::clock::monotonic_ns(),
-            };
+            self.decode_state();
         }
         Ok(fresh)
+    }
+
+    /// Blocks for the controller's next state package (in order, none skipped): the lock-step
+    /// client of a simulated controller whose time waits for it answers every cycle.
+    pub fn wait_state(&mut self, timeout: Duration) -> Result<(), LinkError> {
+        self.client.receive(&self.out, &mut self.vals, timeout)?;
+        self.decode_state();
+        Ok(())
+    }
+
+    fn decode_state(&mut self) {
+        let v = &self.vals;
+        let f = |i: usize| if let Value::Double(x) = v[i] { x } else { f64::NAN };
+        let v6 = |i: usize| if let Value::Vector6d(x) = v[i] { x } else { [f64::NAN; 6] };
+        let i32_ = |i: usize| if let Value::Int32(x) = v[i] { x } else { 0 };
+        let u32_ = |i: usize| if let Value::Uint32(x) = v[i] { x } else { 0 };
+        self.state = RobotState {
+            t_controller_s: f(0),
+            q_rad: v6(1),
+            qd_rad_s: v6(2),
+            tcp_pose: v6(3),
+            robot_mode: i32_(4),
+            safety_mode: i32_(5),
+            runtime_state: u32_(6),
+            safety_status_bits: u32_(7),
+            program_running: i32_(8) == 1,
+            keepalive_echo: i32_(9),
+            digital_output_bits: if let Value::Uint64(x) = v[10] { x } else { 0 },
+            t_received_ns: rt_config::clock::monotonic_ns(),
+        };
     }
 
     /// Writes one cycle's command (and the keep-alive the program's watchdog needs).

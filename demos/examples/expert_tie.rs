@@ -1,0 +1,84 @@
+//! Runs the action-space expert kinematically on seeds and prints each action and the outcome.
+//! usage: cargo run --release -p hitch_demos --example expert_tie -- FIRST_SEED COUNT [crossed]
+use hitch_demos::cell::{view, KinematicCell};
+use hitch_demos::expert::{diagram, Expert, ExpertParams};
+use hitch_servo::motion::DownPose;
+use hitch_sim::world::World;
+use rt_config::SimConfig;
+
+fn main() {
+    let a: Vec<String> = std::env::args().collect();
+    let first: u64 = a.get(1).and_then(|s| s.parse().ok()).unwrap_or(1);
+    let count: u64 = a.get(2).and_then(|s| s.parse().ok()).unwrap_or(1);
+    let mut cfg = SimConfig { mujoco_plugin_dir: concat!(env!("CARGO_MANIFEST_DIR"), "/../.native/mujoco_plugin").into(), ..SimConfig::default() };
+    if a.get(3).map(String::as_str) == Some("crossed") {
+        cfg.initial_state = rt_config::InitialStratum::Crossed;
+    }
+    let model = hitch_sim::robot_model();
+    let obs = DownPose::from_iso(&model.fk(&cfg.q_initial_rad));
+    let mut formed = 0;
+    for seed in first..first + count {
+        let t0 = std::time::Instant::now();
+        let w = World::new(&cfg, seed, 1.0).expect("world");
+        let mut cell = KinematicCell::new(w, obs);
+        let mut ex = Expert::new(ExpertParams::default(), seed);
+        let mut stop = None;
+        loop {
+            let v = view(&cell.world);
+            match ex.next_action(&v) {
+                Ok(Some(act)) => {
+                    let o = cell.run(&act, 0.5).expect("run");
+                    let v = view(&cell.world);
+                    let r = ex.observe(&v);
+                    let d = diagram(&v);
+                    eprintln!(
+                        "  seed {seed} #{:2} {:5} pick arc {:.2} θ {:+4.0}° held {} min d {:.1} mm | hh {} w {:.2} {:?}",
+                        ex.actions,
+                        act.phase.name(),
+                        act.pick_arc_m,
+                        act.theta_rad.to_degrees(),
+                        o.held,
+                        o.min_segment_distance_m * 1e3,
+                        d.as_ref().map(|d| d.half_hitch).unwrap_or(false),
+                        d.as_ref().map(|d| d.winding_turns).unwrap_or(f64::NAN),
+                        r.as_ref().err()
+                    );
+                    if let Err(e) = r {
+                        stop = Some(format!("{e:?}"));
+                        break;
+                    }
+                }
+                Ok(None) => break,
+                Err(e) => {
+                    stop = Some(format!("{e:?}"));
+                    break;
+                }
+            }
+        }
+        let d = diagram(&view(&cell.world));
+        let ok = d.as_ref().map(|d| d.valid && d.half_hitch).unwrap_or(false);
+        if ok && std::env::var_os("PULL").is_some() {
+            let lay = *cell.world.layout();
+            let f = hitch_sim::scripted::PoleFrame { centre: lay.pole_xy_m, radius_m: lay.pole_radius_m, exit_rad: lay.exit_angle_rad, sense: ex.sense().unwrap_or(1.0) };
+            let mut exe = hitch_sim::scripted::Executor::new([obs.p_m[0], obs.p_m[1]], hitch_sim::scripted::ExecParams::default());
+            let mut pt = if std::env::var_os("SNUGPULL").is_some() { hitch_sim::hitch_test::PullTest::snug() } else { hitch_sim::hitch_test::PullTest::default() };
+            if let Some(x) = std::env::var("TAILSLIP").ok().and_then(|v| v.parse().ok()) {
+                pt.max_tail_slip_m = Some(x);
+            }
+            let rep = hitch_sim::hitch_test::pull_test(&mut cell.world, &mut exe, &f, &pt).expect("pull");
+            println!("  pull: holds {} {:?} pulled {:.3} lag {:.4} end {:.3} w {:.2}/{:.2}/{:.2} tail {:?} slip {:?} min d {:.1} mm", rep.holds, rep.reasons, rep.pulled_m, rep.max_lag_m, rep.end_move_m, rep.winding_before, rep.winding_loaded, rep.winding_after, rep.tail_m, rep.tail_slip_m, rep.min_segment_distance_m * 1e3);
+        }
+        formed += usize::from(ok);
+        println!(
+            "seed {seed}: formed {ok} actions {} retries {} min d {:.1} mm tail {:?} stop {:?} ({:.1} s sim, {:.1} s wall)",
+            ex.actions,
+            ex.retries,
+            cell.min_segment_distance_m * 1e3,
+            d.as_ref().and_then(|d| d.tail_m),
+            stop,
+            cell.world.time_s(),
+            t0.elapsed().as_secs_f64()
+        );
+    }
+    println!("formed {formed}/{count}");
+}

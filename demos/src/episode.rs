@@ -1,0 +1,543 @@
+//! One demonstration episode, and a dataset of them (`hitch demos`).
+//!
+//! An episode: a seeded initial state → observe (wrist camera frame at the observation pose,
+//! rope keypoints from the perception library run on that frame: what the policy gets) →
+//! the expert's action from ground truth → executed through the servo's RTDE client and
+//! motion execution against the simulated controller ([`crate::rtde_cell`]) → settle → observe
+//! … until the expert is done (the last observation is labelled `done`) → checker: formed, and
+//! the pull test: holds. Format: `docs/demos-format.md`.
+
+use crate::cell::ActionOutcome;
+use crate::expert::{diagram, Expert, ExpertAction, ExpertParams, Phase};
+use crate::rtde_cell::{RtdeCell, RtdeCellError};
+use hitch_npy::npz::NpzWriter;
+use hitch_perception::RopeEstimator;
+use hitch_servo::motion::MotionParams;
+use hitch_sim::camera::{DepthNoise, Renderer, Scene};
+use hitch_sim::world::World;
+use rt_config::{InitialStratum, PerceptionConfig, SimConfig};
+use serde::Serialize;
+use shared_types::{KeypointSetV1, KeypointStatus, RgbdFrameV1, IMAGE_HEIGHT_PX, IMAGE_WIDTH_PX};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+use thiserror::Error;
+
+pub const FORMAT: &str = "robohitch-demos";
+pub const FORMAT_VERSION: u32 = 1;
+
+#[derive(Debug, Clone)]
+pub struct DemoConfig {
+    pub sim: SimConfig,
+    pub perception: PerceptionConfig,
+    pub expert: ExpertParams,
+    pub motion: MotionParams,
+    /// N_r: θ ∈ [−90°, 90°] in this many equal bins.
+    pub rotation_bins: u32,
+    /// Rope settling after each action, s of sim time.
+    pub settle_s: f64,
+    /// An episode ends (not formed) after this many actions.
+    pub max_actions: u32,
+    /// Run the pull test after the tie ("holds").
+    pub pull_test: bool,
+    /// A pick label whose keypoint is farther than this from the expert's pick point is
+    /// flagged (and counted).
+    pub pick_label_max_m: f64,
+}
+
+impl DemoConfig {
+    pub fn new(sim: SimConfig, perception: PerceptionConfig) -> DemoConfig {
+        DemoConfig {
+            sim,
+            perception,
+            expert: ExpertParams::default(),
+            motion: crate::cell::expert_motion(),
+            rotation_bins: 9,
+            settle_s: 0.5,
+            max_actions: 12,
+            pull_test: true,
+            pick_label_max_m: 0.02,
+        }
+    }
+}
+
+#[derive(Debug, Error)]
+pub enum EpisodeError {
+    #[error("world: {0}")]
+    World(#[from] hitch_sim::world::WorldError),
+    #[error("cell: {0}")]
+    Cell(#[from] RtdeCellError),
+    #[error("camera: {0:?}")]
+    Camera(hitch_sim::camera::CameraError),
+    #[error("writing the dataset: {0}")]
+    Write(String),
+}
+
+impl From<hitch_npy::NpyError> for EpisodeError {
+    fn from(e: hitch_npy::NpyError) -> Self {
+        EpisodeError::Write(e.to_string())
+    }
+}
+impl From<std::io::Error> for EpisodeError {
+    fn from(e: std::io::Error) -> Self {
+        EpisodeError::Write(e.to_string())
+    }
+}
+
+/// θ's bin: [−90°, 90°] in `n` equal bins (±90° fall in the end bins).
+pub fn rotation_bin(theta_rad: f64, n: u32) -> u32 {
+    let u = (theta_rad + std::f64::consts::FRAC_PI_2) / std::f64::consts::PI;
+    ((u * n as f64).floor().max(0.0) as u32).min(n - 1)
+}
+
+/// Centre of bin `b` (what a policy predicting that bin executes).
+pub fn rotation_bin_centre(b: u32, n: u32) -> f64 {
+    -std::f64::consts::FRAC_PI_2 + (b as f64 + 0.5) * std::f64::consts::PI / n as f64
+}
+
+/// Pixel of a base-frame point in a frame (pinhole; the sim camera has no distortion).
+pub fn project(frame: &RgbdFrameV1, p_base: [f64; 3]) -> Option<[f64; 2]> {
+    let t = &frame.base_from_camera;
+    let d = [p_base[0] - t.translation_m[0], p_base[1] - t.translation_m[1], p_base[2] - t.translation_m[2]];
+    let r = &t.rotation;
+    // camera ← base = Rᵀ.
+    let pc = [
+        r[0][0] * d[0] + r[1][0] * d[1] + r[2][0] * d[2],
+        r[0][1] * d[0] + r[1][1] * d[1] + r[2][1] * d[2],
+        r[0][2] * d[0] + r[1][2] * d[1] + r[2][2] * d[2],
+    ];
+    hitch_perception::segment::project(&frame.intrinsics, pc)
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct ActionLabel {
+    pub phase: &'static str,
+    /// Index into this observation's keypoints of the one nearest the expert's pick point.
+    pub pick_index: Option<u32>,
+    pub pick_keypoint_distance_m: Option<f64>,
+    /// The nearest keypoint is farther than `pick_label_max_m` (or there are none).
+    pub pick_flagged: bool,
+    pub pick_m: [f64; 3],
+    pub pick_arc_m: f64,
+    pub grasp_yaw_rad: f64,
+    pub theta_rad: f64,
+    pub rotation_bin: u32,
+    pub place_m: [f64; 3],
+    /// Place point in this observation's image (u right, v down, px).
+    pub place_pixel_uv: Option<[f64; 2]>,
+    pub held: bool,
+    pub min_segment_distance_m: f64,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct CheckerState {
+    pub valid: bool,
+    pub half_hitch: bool,
+    pub clove_hitch: bool,
+    pub winding_turns: f64,
+    pub tail_m: Option<f64>,
+    pub crossings: usize,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct StepRecord {
+    pub index: u32,
+    /// `step_NNN.npz`: rgb, depth, keypoints, keypoint_pixels, keypoint_grasp_yaw,
+    /// base_from_camera, centreline.
+    pub observation: String,
+    pub keypoint_status: &'static str,
+    pub keypoint_detail: String,
+    pub keypoint_count: u32,
+    pub t_sim_s: f64,
+    /// True on the observation after the last action (no action follows).
+    pub done: bool,
+    pub action: Option<ActionLabel>,
+    /// Ground truth at this observation (analysis only, never a policy input).
+    pub checker: Option<CheckerState>,
+}
+
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct Timing {
+    pub physics_s: f64,
+    pub render_s: f64,
+    pub perception_s: f64,
+    pub pull_test_s: f64,
+    pub writing_s: f64,
+    /// Everything else: controller, RTDE round trips, the servo side's planning.
+    pub other_s: f64,
+    pub total_s: f64,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct EpisodeSummary {
+    pub episode: u32,
+    pub seed: u64,
+    pub stratum: &'static str,
+    pub dir: String,
+    pub actions: u32,
+    pub retries: u32,
+    pub formed: bool,
+    pub holds: Option<bool>,
+    pub holds_reasons: Vec<String>,
+    pub stop: Option<String>,
+    pub flagged_picks: u32,
+    pub max_pick_keypoint_distance_m: Option<f64>,
+    pub min_segment_distance_m: f64,
+    pub sim_s: f64,
+    pub timing: Timing,
+}
+
+fn stratum_name(s: InitialStratum) -> &'static str {
+    match s {
+        InitialStratum::Uncrossed => "uncrossed",
+        InitialStratum::Crossed => "crossed",
+        InitialStratum::Random => "random",
+    }
+}
+
+fn checker_state(w: &World) -> Option<CheckerState> {
+    diagram(&crate::cell::view(w)).map(|d| CheckerState {
+        valid: d.valid,
+        half_hitch: d.half_hitch,
+        clove_hitch: d.clove_hitch,
+        winding_turns: d.winding_turns,
+        tail_m: d.tail_m,
+        crossings: d.crossings.len(),
+    })
+}
+
+struct Observer {
+    renderer: Renderer,
+    scene: Scene,
+    frame: Box<RgbdFrameV1>,
+    keypoints: Box<KeypointSetV1>,
+    estimator: RopeEstimator,
+    noise: DepthNoise,
+    frames: u64,
+}
+
+impl Observer {
+    fn new(p: &PerceptionConfig) -> Result<Observer, EpisodeError> {
+        Ok(Observer {
+            renderer: Renderer::new(IMAGE_WIDTH_PX, IMAGE_HEIGHT_PX, 1).map_err(EpisodeError::Camera)?,
+            scene: Scene::new([25, 25, 28], nalgebra::Vector3::new(0.3, -0.2, 1.0), 0.35),
+            // SAFETY: both are plain-data message types for which all-zero bytes are valid.
+            frame: unsafe { Box::<RgbdFrameV1>::new_zeroed().assume_init() },
+            keypoints: unsafe { Box::<KeypointSetV1>::new_zeroed().assume_init() },
+            estimator: RopeEstimator::new(p),
+            noise: DepthNoise::l515(),
+            frames: 0,
+        })
+    }
+
+    /// Renders the cell now and runs perception on the frame.
+    fn observe(&mut self, cell: &RtdeCell, cfg: &SimConfig, seed: u64, t: &mut Timing) -> Result<(), EpisodeError> {
+        let t0 = Instant::now();
+        let q = cell.ctl.q_rad();
+        hitch_sim::wrist_camera::render_into(
+            &mut self.renderer,
+            &mut self.scene,
+            &cell.world,
+            cell.ctl.model(),
+            &q,
+            cell.gripper_closed(),
+            cfg.background,
+            &self.noise,
+            seed,
+            self.frames,
+            &mut self.frame,
+        )
+        .map_err(EpisodeError::Camera)?;
+        self.frames += 1;
+        self.frame.header.seq = self.frames;
+        let t1 = Instant::now();
+        *self.keypoints = unsafe { std::mem::zeroed() };
+        self.estimator.estimate(&self.frame, &mut self.keypoints);
+        t.render_s += (t1 - t0).as_secs_f64();
+        t.perception_s += t1.elapsed().as_secs_f64();
+        Ok(())
+    }
+
+    fn nearest_keypoint(&self, p: [f64; 3]) -> Option<(u32, f64)> {
+        let k = &self.keypoints;
+        if k.status_code() != KeypointStatus::Valid {
+            return None;
+        }
+        (0..k.count as usize)
+            .map(|i| {
+                let q = k.positions_base_m[i];
+                let d = ((q[0] as f64 - p[0]).powi(2) + (q[1] as f64 - p[1]).powi(2) + (q[2] as f64 - p[2]).powi(2)).sqrt();
+                (i as u32, d)
+            })
+            .min_by(|a, b| a.1.total_cmp(&b.1))
+    }
+
+    fn write(&self, path: &Path, w: &World) -> Result<(), EpisodeError> {
+        let k = &self.keypoints;
+        let n = if k.status_code() == KeypointStatus::Valid { k.count as usize } else { 0 };
+        let mut z = NpzWriter::new(path);
+        z.add("rgb", &[IMAGE_HEIGHT_PX, IMAGE_WIDTH_PX, 3], &self.frame.rgb[..])?;
+        z.add("depth", &[IMAGE_HEIGHT_PX, IMAGE_WIDTH_PX], &self.frame.depth[..])?;
+        let flat = |v: &[[f32; 3]]| v.iter().flatten().copied().collect::<Vec<f32>>();
+        z.add("keypoints", &[n, 3], &flat(&k.positions_base_m[..n]))?;
+        z.add("keypoint_pixels", &[n, 2], &k.pixel_uv[..n].iter().flatten().copied().collect::<Vec<f32>>())?;
+        z.add("keypoint_grasp_yaw", &[n], &k.grasp_yaw_rad[..n])?;
+        let t = &self.frame.base_from_camera;
+        let mut m = [0.0f64; 16];
+        for r in 0..3 {
+            for c in 0..3 {
+                m[r * 4 + c] = t.rotation[r][c];
+            }
+            m[r * 4 + 3] = t.translation_m[r];
+        }
+        m[15] = 1.0;
+        z.add("base_from_camera", &[4, 4], &m)?;
+        let mut cl = Vec::new();
+        w.centreline(&mut cl);
+        z.add("centreline", &[cl.len(), 3], &cl.iter().flatten().map(|&v| v as f32).collect::<Vec<f32>>())?;
+        z.finish()?;
+        Ok(())
+    }
+}
+
+/// Runs one episode; with `dir`, records it there (`episode.json` written last).
+pub fn run_episode(cfg: &DemoConfig, episode: u32, seed: u64, stratum: InitialStratum, dir: Option<&Path>) -> Result<EpisodeSummary, EpisodeError> {
+    let t_start = Instant::now();
+    let mut timing = Timing::default();
+    let mut sim = cfg.sim.clone();
+    sim.initial_state = stratum;
+    let world = World::new(&sim, seed, hitch_sim::SETTLE_S)?;
+    let stratum = world.stratum;
+    let mut cell = RtdeCell::start(world, sim.q_initial_rad, cfg.motion)?;
+    let mut obs = Observer::new(&cfg.perception)?;
+    let mut expert = Expert::new(cfg.expert, seed);
+    if let Some(d) = dir {
+        std::fs::create_dir_all(d)?;
+    }
+    let mut steps: Vec<StepRecord> = Vec::new();
+    let mut stop = None;
+    let mut flagged = 0;
+    let mut max_pick_d: Option<f64> = None;
+    // Sim time before the first observation: the controller's first cycles, the rope at rest.
+    cell.settle(cfg.settle_s)?;
+    loop {
+        obs.observe(&cell, &sim, seed, &mut timing)?;
+        let i = steps.len() as u32;
+        let name = format!("step_{i:03}.npz");
+        if let Some(d) = dir {
+            let t0 = Instant::now();
+            obs.write(&d.join(&name), &cell.world)?;
+            timing.writing_s += t0.elapsed().as_secs_f64();
+        }
+        let k = &obs.keypoints;
+        let mut rec = StepRecord {
+            index: i,
+            observation: name,
+            keypoint_status: k.status_code().describe(),
+            keypoint_detail: k.detail.as_str().to_string(),
+            keypoint_count: k.count,
+            t_sim_s: cell.world.time_s(),
+            done: false,
+            action: None,
+            checker: checker_state(&cell.world),
+        };
+        let next = if expert.actions >= cfg.max_actions {
+            stop = Some(format!("{} actions without finishing", cfg.max_actions));
+            None
+        } else {
+            match expert.next_action(&crate::cell::view(&cell.world)) {
+                Ok(a) => a,
+                Err(e) => {
+                    stop = Some(format!("{e:?}"));
+                    None
+                }
+            }
+        };
+        let Some(a) = next else {
+            rec.done = true;
+            steps.push(rec);
+            break;
+        };
+        let label = label_of(cfg, &obs, &a);
+        if label.pick_flagged {
+            flagged += 1;
+        }
+        if let Some(d) = label.pick_keypoint_distance_m {
+            max_pick_d = Some(max_pick_d.map_or(d, |m: f64| m.max(d)));
+        }
+        let outcome: ActionOutcome = match cell.run(&a, cfg.settle_s) {
+            Ok(o) => o,
+            Err(RtdeCellError::Action(why)) => {
+                stop = Some(format!("servo: {why}"));
+                rec.action = Some(label);
+                steps.push(rec);
+                // The observation after a refused action is the episode's last.
+                obs.observe(&cell, &sim, seed, &mut timing)?;
+                let i = steps.len() as u32;
+                let name = format!("step_{i:03}.npz");
+                if let Some(d) = dir {
+                    obs.write(&d.join(&name), &cell.world)?;
+                }
+                steps.push(StepRecord {
+                    index: i,
+                    observation: name,
+                    keypoint_status: obs.keypoints.status_code().describe(),
+                    keypoint_detail: obs.keypoints.detail.as_str().to_string(),
+                    keypoint_count: obs.keypoints.count,
+                    t_sim_s: cell.world.time_s(),
+                    done: true,
+                    action: None,
+                    checker: checker_state(&cell.world),
+                });
+                break;
+            }
+            Err(e) => return Err(e.into()),
+        };
+        rec.action = Some(ActionLabel { held: outcome.held, min_segment_distance_m: outcome.min_segment_distance_m, ..label });
+        steps.push(rec);
+        if let Err(e) = expert.observe(&crate::cell::view(&cell.world)) {
+            stop = Some(format!("{e:?}"));
+        }
+    }
+    timing.physics_s = cell.physics_s;
+    let min_d = cell.min_segment_distance_m;
+    let sense = expert.sense().unwrap_or(1.0);
+    let mut world = cell.finish();
+    let formed = diagram(&crate::cell::view(&world)).is_some_and(|d| d.valid && d.half_hitch);
+    let (holds, reasons) = if cfg.pull_test && formed {
+        let t0 = Instant::now();
+        let lay = *world.layout();
+        let f = hitch_sim::scripted::PoleFrame { centre: lay.pole_xy_m, radius_m: lay.pole_radius_m, exit_rad: lay.exit_angle_rad, sense };
+        let mut ex = hitch_sim::scripted::Executor::new([lay.pole_xy_m[0], lay.pole_xy_m[1]], hitch_sim::scripted::ExecParams::default());
+        let rep = hitch_sim::hitch_test::pull_test(&mut world, &mut ex, &f, &hitch_sim::hitch_test::PullTest::default())?;
+        timing.pull_test_s = t0.elapsed().as_secs_f64();
+        (Some(rep.holds), rep.reasons)
+    } else if cfg.pull_test {
+        (Some(false), vec!["not formed".to_string()])
+    } else {
+        (None, vec![])
+    };
+    timing.total_s = t_start.elapsed().as_secs_f64();
+    timing.other_s = (timing.total_s - timing.physics_s - timing.render_s - timing.perception_s - timing.pull_test_s - timing.writing_s).max(0.0);
+    let summary = EpisodeSummary {
+        episode,
+        seed,
+        stratum: stratum_name(stratum),
+        dir: dir.and_then(|d| d.file_name()).map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(),
+        actions: expert.actions,
+        retries: expert.retries,
+        formed,
+        holds,
+        holds_reasons: reasons,
+        stop,
+        flagged_picks: flagged,
+        max_pick_keypoint_distance_m: max_pick_d,
+        min_segment_distance_m: min_d,
+        sim_s: world.time_s(),
+        timing,
+    };
+    if let Some(d) = dir {
+        let ep = serde_json::json!({
+            "format": FORMAT,
+            "version": FORMAT_VERSION,
+            "summary": &summary,
+            "rotation_bins": cfg.rotation_bins,
+            "image": { "width_px": IMAGE_WIDTH_PX, "height_px": IMAGE_HEIGHT_PX, "depth_unit_m": obs.frame.depth_unit_m,
+                       "intrinsics": { "fx_px": obs.frame.intrinsics.fx_px, "fy_px": obs.frame.intrinsics.fy_px, "cx_px": obs.frame.intrinsics.cx_px, "cy_px": obs.frame.intrinsics.cy_px } },
+            "scenario": { "rope_diameter_m": sim.rope_diameter_m, "rope_length_m": sim.rope_length_m, "material": format!("{:?}", sim.rope_material).to_lowercase(), "background": format!("{:?}", sim.background).to_lowercase() },
+            "steps": steps,
+        });
+        let tmp = d.join("episode.json.tmp");
+        std::fs::write(&tmp, serde_json::to_string_pretty(&ep).map_err(|e| EpisodeError::Write(e.to_string()))?)?;
+        std::fs::rename(&tmp, d.join("episode.json"))?;
+    }
+    Ok(summary)
+}
+
+fn label_of(cfg: &DemoConfig, obs: &Observer, a: &ExpertAction) -> ActionLabel {
+    let nearest = obs.nearest_keypoint(a.pick_m);
+    ActionLabel {
+        phase: match a.phase {
+            Phase::Lay => "lay",
+            Phase::Route(_) => "route",
+            Phase::Dress => "dress",
+        },
+        pick_index: nearest.map(|n| n.0),
+        pick_keypoint_distance_m: nearest.map(|n| n.1),
+        pick_flagged: nearest.is_none_or(|n| n.1 > cfg.pick_label_max_m),
+        pick_m: a.pick_m,
+        pick_arc_m: a.pick_arc_m,
+        grasp_yaw_rad: a.grasp_yaw_rad,
+        theta_rad: a.theta_rad,
+        rotation_bin: rotation_bin(a.theta_rad, cfg.rotation_bins),
+        place_m: a.place_m,
+        place_pixel_uv: project(&obs.frame, a.place_m),
+        held: false,
+        min_segment_distance_m: f64::NAN,
+    }
+}
+
+/// The stratum of episode `i`: uncrossed and crossed alternate (stratified), unless the config
+/// fixes one.
+pub fn stratum_of(cfg: &SimConfig, i: u32) -> InitialStratum {
+    match cfg.initial_state {
+        InitialStratum::Random => {
+            if i % 2 == 0 {
+                InitialStratum::Uncrossed
+            } else {
+                InitialStratum::Crossed
+            }
+        }
+        s => s,
+    }
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct Manifest {
+    pub format: &'static str,
+    pub version: u32,
+    pub seed: u64,
+    pub episodes: Vec<EpisodeSummary>,
+    /// Episodes that ended in an error (not a failed tie: the cell itself failed).
+    pub errors: Vec<(u32, String)>,
+}
+
+/// Generates `n` episodes (seeds `seed`, `seed + 1`, …) into `out` on `workers` threads;
+/// `progress(done, n, formed)` after each. The result does not depend on `workers`.
+pub fn generate(cfg: &DemoConfig, n: u32, seed: u64, out: &Path, workers: usize, progress: &(dyn Fn(u32, u32, u32) + Sync)) -> Result<Manifest, EpisodeError> {
+    std::fs::create_dir_all(out)?;
+    let next = std::sync::atomic::AtomicU32::new(0);
+    let done = std::sync::atomic::AtomicU32::new(0);
+    let formed = std::sync::atomic::AtomicU32::new(0);
+    let results = std::sync::Mutex::new(Vec::new());
+    std::thread::scope(|s| {
+        for _ in 0..workers.max(1) {
+            s.spawn(|| loop {
+                let i = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                if i >= n {
+                    break;
+                }
+                let dir: PathBuf = out.join(format!("episode_{i:04}"));
+                let r = run_episode(cfg, i, seed + i as u64, stratum_of(&cfg.sim, i), Some(&dir));
+                if matches!(&r, Ok(e) if e.formed) {
+                    formed.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                }
+                let d = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
+                progress(d, n, formed.load(std::sync::atomic::Ordering::Relaxed));
+                results.lock().unwrap_or_else(|p| p.into_inner()).push((i, r.map_err(|e| e.to_string())));
+            });
+        }
+    });
+    let mut results = results.into_inner().unwrap_or_else(|p| p.into_inner());
+    results.sort_by_key(|r| r.0);
+    let mut m = Manifest { format: FORMAT, version: FORMAT_VERSION, seed, episodes: vec![], errors: vec![] };
+    for (i, r) in results {
+        match r {
+            Ok(e) => m.episodes.push(e),
+            Err(e) => m.errors.push((i, e)),
+        }
+    }
+    let tmp = out.join("manifest.json.tmp");
+    std::fs::write(&tmp, serde_json::to_string_pretty(&m).map_err(|e| EpisodeError::Write(e.to_string()))?)?;
+    std::fs::rename(&tmp, out.join("manifest.json"))?;
+    Ok(m)
+}

@@ -1,0 +1,443 @@
+//! A ground-truth expert that ties a half hitch using only the policy's action space: pick a
+//! rope point, rotate θ ∈ [−90°, 90°] during the transport, place at a point on the table (a
+//! pixel of the observation image). The servo turns each action into the same straight
+//! descend → close → lift → transport → lower → open motion it runs for the policy, so a carry
+//! round the pole is a sequence of chords, each clear of the pole.
+//!
+//! Between actions the expert reads the ground-truth centreline and checks the phase took
+//! (the checker's diagram for the tuck); a phase that did not take is retried with a jittered
+//! target (`../shared/docs/hitch.md`, "Expert plan").
+
+use hitch_checker::{check_diagram, CheckParams, DiagramReport, Pole};
+use rt_config::rng::SplitMix64;
+use std::f64::consts::{FRAC_PI_2, PI, TAU};
+
+/// What the expert knows of the cell (ground truth; never the policy's input).
+#[derive(Debug, Clone)]
+pub struct RopeView {
+    /// Rope centreline from the hole to the working end, base frame, m.
+    pub centreline_m: Vec<[f64; 3]>,
+    pub pole_xy_m: [f64; 2],
+    pub pole_radius_m: f64,
+    pub diameter_m: f64,
+    /// Direction the rope leaves the hole, rad about z.
+    pub exit_rad: f64,
+}
+
+/// The phases of the half hitch.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Phase {
+    /// Lay the standing part straight out of the hole.
+    Lay,
+    /// Carry the end round the pole and tuck it: one chord to route way-point `k` (the
+    /// furthest one a chord clear of the pole reaches).
+    Route(u16),
+    /// Pull the end out radially to take up slack in the turn.
+    Dress,
+}
+
+impl Phase {
+    pub fn name(&self) -> &'static str {
+        match self {
+            Phase::Lay => "lay",
+            Phase::Route(_) => "route",
+            Phase::Dress => "dress",
+        }
+    }
+}
+
+/// One action in the policy's action space.
+#[derive(Debug, Clone, Copy)]
+pub struct ExpertAction {
+    pub phase: Phase,
+    /// Arc length from the hole of the picked rope point, m (ground truth; the pick label is
+    /// the keypoint nearest `pick_m`).
+    pub pick_arc_m: f64,
+    /// The picked rope point (rope centre), base frame, m.
+    pub pick_m: [f64; 3],
+    /// Closing direction of the jaws (across the rope), wrapped into [−90°, 90°].
+    pub grasp_yaw_rad: f64,
+    /// Rotation during transport, [−90°, 90°].
+    pub theta_rad: f64,
+    /// Where the picked point is put down (rope centre on the table), base frame, m.
+    pub place_m: [f64; 3],
+}
+
+/// Geometry of the tie, in the pole frame (ρ from the pole axis, α from the rope's exit
+/// direction in the wrap sense).
+#[derive(Debug, Clone, Copy)]
+pub struct ExpertParams {
+    /// Lay: the rope point this far from the hole goes to (ρ, α = 0).
+    pub lay_arc_m: f64,
+    pub lay_rho_m: f64,
+    /// The end's route (ρ, α): round the pole at `wrap_rho_m` from `wrap_from_rad` to
+    /// `wrap_to_rad`, then in along the tuck's (ρ, α) points, under the standing part where it
+    /// hangs from the hole (α = 2π) and on round. Way-points every `route_step_rad`.
+    pub wrap_rho_m: f64,
+    pub wrap_from_rad: f64,
+    pub wrap_to_rad: f64,
+    pub tuck: [(f64, f64); 3],
+    pub route_step_rad: f64,
+    /// Most rotation of the route one chord may cover, round the pole and (smaller: the end
+    /// goes in under the standing part gently) past the end of the wrap.
+    pub max_chord_rad: f64,
+    pub max_tuck_chord_rad: f64,
+    /// Dress: the end is pulled radially out by this much, m.
+    pub dress_m: f64,
+    /// Picked point for the end: this far back from the tip, m.
+    pub end_back_m: f64,
+    /// Least distance of the gripper path (the rope centre under it) from the pole surface.
+    pub clearance_m: f64,
+    /// Retries per phase (each with a jittered target) before the episode gives up.
+    pub retries: u32,
+    pub jitter_rho_m: f64,
+    pub jitter_alpha_rad: f64,
+}
+
+impl Default for ExpertParams {
+    fn default() -> Self {
+        ExpertParams {
+            lay_arc_m: 0.12,
+            lay_rho_m: 0.133,
+            wrap_rho_m: 0.12,
+            wrap_from_rad: 60f64.to_radians(),
+            wrap_to_rad: 290f64.to_radians(),
+            tuck: [(0.062, 325f64.to_radians()), (0.060, 365f64.to_radians()), (0.058, 410f64.to_radians())],
+            route_step_rad: 10f64.to_radians(),
+            max_chord_rad: 130f64.to_radians(),
+            max_tuck_chord_rad: 50f64.to_radians(),
+            // Off: pulling the end out through the nip (straight or twisted) drags the strands
+            // through each other in today's soft rope–rope contact (monitor 0.5–3.9 mm, seeds 7, 9).
+            dress_m: 0.0,
+            end_back_m: 0.015,
+            clearance_m: 0.008,
+            retries: 2,
+            jitter_rho_m: 0.006,
+            jitter_alpha_rad: 6f64.to_radians(),
+        }
+    }
+}
+
+/// Pole frame: polar coordinates about the pole axis.
+#[derive(Debug, Clone, Copy)]
+pub struct Frame {
+    pub centre: [f64; 2],
+    pub radius_m: f64,
+    pub exit_rad: f64,
+    /// +1 counter-clockwise seen from above.
+    pub sense: f64,
+}
+
+impl Frame {
+    pub fn xy(&self, rho: f64, alpha: f64) -> [f64; 2] {
+        let a = self.exit_rad + self.sense * alpha;
+        [self.centre[0] + rho * a.cos(), self.centre[1] + rho * a.sin()]
+    }
+    pub fn polar(&self, xy: [f64; 2]) -> (f64, f64) {
+        let (dx, dy) = (xy[0] - self.centre[0], xy[1] - self.centre[1]);
+        (dx.hypot(dy), wrap_pi((dy.atan2(dx) - self.exit_rad) * self.sense))
+    }
+    /// Distance from the pole axis of the segment a–b (table plane).
+    pub fn chord_distance(&self, a: [f64; 2], b: [f64; 2]) -> f64 {
+        let (ax, ay) = (a[0] - self.centre[0], a[1] - self.centre[1]);
+        let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
+        let l2 = dx * dx + dy * dy;
+        let t = if l2 > 0.0 { (-(ax * dx + ay * dy) / l2).clamp(0.0, 1.0) } else { 0.0 };
+        (ax + t * dx).hypot(ay + t * dy)
+    }
+}
+
+pub fn wrap_pi(a: f64) -> f64 {
+    (a + PI).rem_euclid(TAU) - PI
+}
+
+/// Into [−π/2, π/2] (a line's direction: the jaws are symmetric).
+pub fn wrap_half_pi(a: f64) -> f64 {
+    let a = wrap_pi(a);
+    if a > FRAC_PI_2 {
+        a - PI
+    } else if a < -FRAC_PI_2 {
+        a + PI
+    } else {
+        a
+    }
+}
+
+/// Arc-length parametrised view of a centreline.
+pub struct Polyline<'a> {
+    pts: &'a [[f64; 3]],
+    cum: Vec<f64>,
+}
+
+impl<'a> Polyline<'a> {
+    pub fn new(pts: &'a [[f64; 3]]) -> Polyline<'a> {
+        let mut cum = Vec::with_capacity(pts.len());
+        let mut s = 0.0;
+        for i in 0..pts.len() {
+            if i > 0 {
+                s += dist3(&pts[i - 1], &pts[i]);
+            }
+            cum.push(s);
+        }
+        Polyline { pts, cum }
+    }
+    pub fn length_m(&self) -> f64 {
+        self.cum.last().copied().unwrap_or(0.0)
+    }
+    /// Point and unit tangent (towards the working end) at arc length `s`.
+    pub fn at(&self, s: f64) -> ([f64; 3], [f64; 3]) {
+        let n = self.pts.len();
+        if n < 2 {
+            return (self.pts.first().copied().unwrap_or([0.0; 3]), [1.0, 0.0, 0.0]);
+        }
+        let s = s.clamp(0.0, self.length_m());
+        let i = match self.cum.binary_search_by(|c| c.total_cmp(&s)) {
+            Ok(i) => i.min(n - 2),
+            Err(i) => i.saturating_sub(1).min(n - 2),
+        };
+        let (a, b) = (self.pts[i], self.pts[i + 1]);
+        let l = (self.cum[i + 1] - self.cum[i]).max(1e-12);
+        let t = ((s - self.cum[i]) / l).clamp(0.0, 1.0);
+        let p = [a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1]), a[2] + t * (b[2] - a[2])];
+        let d = [(b[0] - a[0]) / l, (b[1] - a[1]) / l, (b[2] - a[2]) / l];
+        (p, d)
+    }
+}
+
+fn dist3(a: &[f64; 3], b: &[f64; 3]) -> f64 {
+    ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
+}
+
+/// The checker's diagram test on a view.
+pub fn diagram(v: &RopeView) -> Option<DiagramReport> {
+    let pole = Pole { x_m: v.pole_xy_m[0], y_m: v.pole_xy_m[1], radius_m: v.pole_radius_m };
+    check_diagram(&v.centreline_m, &pole, v.diameter_m, &CheckParams::default()).ok()
+}
+
+/// Unwrapped polar angle (α, pole frame) of every centreline vertex, and each ρ.
+pub fn unwrapped_alpha(v: &RopeView, f: &Frame) -> Vec<(f64, f64)> {
+    let mut out: Vec<(f64, f64)> = Vec::with_capacity(v.centreline_m.len());
+    for p in &v.centreline_m {
+        let (rho, a) = f.polar([p[0], p[1]]);
+        let a = match out.last() {
+            Some(&(_, prev)) => prev + wrap_pi(a - prev),
+            None => a,
+        };
+        out.push((rho, a));
+    }
+    out
+}
+
+/// Why an episode stopped early.
+#[derive(Debug, Clone, PartialEq)]
+pub enum ExpertStop {
+    /// A phase failed after all its retries.
+    PhaseFailed { phase: Phase, why: String },
+    /// No chord towards the next target clears the pole.
+    NoClearChord(Phase),
+}
+
+/// The expert: phase state, retries, the jitter stream (seeded: an episode is deterministic).
+pub struct Expert {
+    pub p: ExpertParams,
+    frame: Option<Frame>,
+    phase: Option<Phase>,
+    attempt: u32,
+    rng: SplitMix64,
+    /// The target of the action in flight (for the progress check).
+    target: Option<(f64, f64)>,
+    pub actions: u32,
+    pub retries: u32,
+}
+
+impl Expert {
+    pub fn new(p: ExpertParams, seed: u64) -> Expert {
+        Expert { p, frame: None, phase: Some(Phase::Lay), attempt: 0, rng: SplitMix64::new(seed ^ 0x6578_7065_7274), target: None, actions: 0, retries: 0 }
+    }
+
+    /// The wrap sense (+1 counter-clockwise seen from above), once the first action chose it.
+    pub fn sense(&self) -> Option<f64> {
+        self.frame.map(|f| f.sense)
+    }
+
+    pub fn phase(&self) -> Option<Phase> {
+        self.phase
+    }
+
+    /// The wrap sense is fixed once, from the side the free rope lies on at the start.
+    fn frame(&mut self, v: &RopeView) -> Frame {
+        if let Some(f) = self.frame {
+            return f;
+        }
+        let mut f = Frame { centre: v.pole_xy_m, radius_m: v.pole_radius_m, exit_rad: v.exit_rad, sense: 1.0 };
+        let end = unwrapped_alpha(v, &f).last().map(|x| x.1).unwrap_or(0.0);
+        f.sense = if end >= 0.0 { 1.0 } else { -1.0 };
+        self.frame = Some(f);
+        f
+    }
+
+    fn jitter(&mut self) -> (f64, f64) {
+        if self.attempt == 0 {
+            return (0.0, 0.0);
+        }
+        let u = |r: &mut SplitMix64| r.uniform() * 2.0 - 1.0;
+        (u(&mut self.rng) * self.p.jitter_rho_m, u(&mut self.rng) * self.p.jitter_alpha_rad)
+    }
+
+    /// The end's route as (ρ, α) way-points (unwrapped α).
+    pub fn route(&self) -> Vec<(f64, f64)> {
+        let p = &self.p;
+        let mut v = Vec::new();
+        let n = (((p.wrap_to_rad - p.wrap_from_rad) / p.route_step_rad).ceil() as usize).max(1);
+        for i in 0..=n {
+            v.push((p.wrap_rho_m, p.wrap_from_rad + (p.wrap_to_rad - p.wrap_from_rad) * i as f64 / n as f64));
+        }
+        let mut prev = (p.wrap_rho_m, p.wrap_to_rad);
+        for &t in &p.tuck {
+            let n = (((t.1 - prev.1) / p.route_step_rad).ceil() as usize).max(1);
+            for i in 1..=n {
+                let u = i as f64 / n as f64;
+                v.push((prev.0 + u * (t.0 - prev.0), prev.1 + u * (t.1 - prev.1)));
+            }
+            prev = t;
+        }
+        v
+    }
+
+    /// The next action for the rope as it is now, or `Ok(None)` when the tie is complete.
+    pub fn next_action(&mut self, v: &RopeView) -> Result<Option<ExpertAction>, ExpertStop> {
+        let f = self.frame(v);
+        let Some(phase) = self.phase else { return Ok(None) };
+        let line = Polyline::new(&v.centreline_m);
+        let r = v.diameter_m / 2.0;
+        let polar = unwrapped_alpha(v, &f);
+        let end_arc = (line.length_m() - self.p.end_back_m).max(0.0);
+        let (jr, ja) = self.jitter();
+        // The gripper path must clear the pole (the chord of the rope point under it).
+        let min_d = f.radius_m + r + self.p.clearance_m;
+        let (phase, pick_arc, target) = match phase {
+            Phase::Lay => (phase, self.p.lay_arc_m, (self.p.lay_rho_m + jr, ja)),
+            Phase::Route(_) => {
+                let (pick, _) = line.at(end_arc);
+                // The end's own unwrapped angle: the polar angle of the vertex nearest the pick.
+                let a_end = polar.last().map(|x| x.1).unwrap_or(0.0);
+                let route = self.route();
+                let first = route.iter().position(|w| w.1 > a_end + 5f64.to_radians());
+                let Some(first) = first else {
+                    // The end is already past the route's last way-point: the route is done.
+                    return match diagram(v) {
+                        Some(d) if d.valid && d.half_hitch => {
+                            self.phase = if self.p.dress_m > 0.0 { Some(Phase::Dress) } else { None };
+                            if self.phase.is_some() {
+                                self.next_action(v)
+                            } else {
+                                Ok(None)
+                            }
+                        }
+                        _ => {
+                            self.phase = None;
+                            Err(ExpertStop::PhaseFailed { phase, why: "the end is past the route without a half hitch".into() })
+                        }
+                    };
+                };
+                let mut best = None;
+                for (j, w) in route.iter().enumerate().skip(first) {
+                    let limit = if w.1 > self.p.wrap_to_rad + 1e-9 { self.p.max_tuck_chord_rad } else { self.p.max_chord_rad };
+                    if w.1 - a_end > limit {
+                        break;
+                    }
+                    let xy = f.xy(w.0 + jr, w.1 + ja);
+                    if f.chord_distance([pick[0], pick[1]], xy) >= min_d {
+                        best = Some(j);
+                    }
+                }
+                let Some(j) = best else { return Err(ExpertStop::NoClearChord(phase)) };
+                (Phase::Route(j as u16), end_arc, (route[j].0 + jr, route[j].1 + ja))
+            }
+            Phase::Dress => {
+                let (rho, a) = polar.last().copied().unwrap_or((0.1, 0.0));
+                (phase, end_arc, (rho + self.p.dress_m + jr, a + ja))
+            }
+        };
+        self.phase = Some(phase);
+        let (pick, tangent) = line.at(pick_arc);
+        let place_xy = f.xy(target.0, target.1);
+        if f.chord_distance([pick[0], pick[1]], place_xy) < min_d {
+            return Err(ExpertStop::NoClearChord(phase));
+        }
+        let phi_pick = tangent[1].atan2(tangent[0]);
+        // Where the rope should point once placed: along the wrap (tangent of the circle in
+        // the wrap sense) on the route, radially out for the lay and the dress.
+        let a_world = f.exit_rad + f.sense * target.1;
+        let phi_place = match phase {
+            Phase::Lay => a_world,
+            // Straight out as it lies: twisting the end in the nip drags strands into each other.
+            Phase::Dress => phi_pick,
+            Phase::Route(_) => a_world + f.sense * FRAC_PI_2,
+        };
+        let theta = wrap_pi(phi_place - phi_pick).clamp(-FRAC_PI_2, FRAC_PI_2);
+        self.target = Some(target);
+        self.actions += 1;
+        Ok(Some(ExpertAction {
+            phase,
+            pick_arc_m: pick_arc,
+            pick_m: pick,
+            grasp_yaw_rad: wrap_half_pi(phi_pick + FRAC_PI_2),
+            theta_rad: theta,
+            place_m: [place_xy[0], place_xy[1], r],
+        }))
+    }
+
+    /// After the action ran and the rope settled: did the phase take? Advances, or schedules a
+    /// retry, or gives up.
+    pub fn observe(&mut self, v: &RopeView) -> Result<(), ExpertStop> {
+        let f = self.frame(v);
+        let Some(phase) = self.phase else { return Ok(()) };
+        let polar = unwrapped_alpha(v, &f);
+        let (_, a_end) = polar.last().copied().unwrap_or((0.0, 0.0));
+        let route_len = self.route().len();
+        let half_hitch = || match diagram(v) {
+            Some(d) if d.valid && d.half_hitch => (true, String::new()),
+            Some(d) => (false, format!("diagram: half hitch {}, valid {}, w {:.2}, {:?}", d.half_hitch, d.valid, d.winding_turns, d.reason)),
+            None => (false, "checker refused the centreline".into()),
+        };
+        let (ok, why) = match phase {
+            Phase::Lay => {
+                let line = Polyline::new(&v.centreline_m);
+                let (p, _) = line.at(self.p.lay_arc_m);
+                let t = self.target.unwrap_or((self.p.lay_rho_m, 0.0));
+                let want = f.xy(t.0, t.1);
+                let d = (p[0] - want[0]).hypot(p[1] - want[1]);
+                (d < 0.03, format!("standing point {:.1} cm from its place", d * 100.0))
+            }
+            Phase::Route(j) => {
+                let want = self.target.map(|t| t.1).unwrap_or(0.0);
+                if a_end < want - 25f64.to_radians() {
+                    (false, format!("end at {:.0}°, wanted {:.0}°", a_end.to_degrees(), want.to_degrees()))
+                } else if j as usize + 1 == route_len {
+                    half_hitch()
+                } else {
+                    (true, String::new())
+                }
+            }
+            Phase::Dress => half_hitch(),
+        };
+        if ok {
+            self.attempt = 0;
+            self.phase = match phase {
+                Phase::Lay => Some(Phase::Route(0)),
+                Phase::Route(j) if j as usize + 1 < route_len => Some(Phase::Route(j + 1)),
+                Phase::Route(_) if self.p.dress_m > 0.0 => Some(Phase::Dress),
+                Phase::Route(_) | Phase::Dress => None,
+            };
+            Ok(())
+        } else if self.attempt < self.p.retries && !matches!(phase, Phase::Dress) && !(matches!(phase, Phase::Route(j) if j as usize + 1 == route_len) && a_end >= self.target.map(|t| t.1).unwrap_or(0.0) - 25f64.to_radians()) {
+            self.attempt += 1;
+            self.retries += 1;
+            Ok(())
+        } else {
+            self.phase = None;
+            Err(ExpertStop::PhaseFailed { phase, why })
+        }
+    }
+}
