@@ -441,3 +441,26 @@ impl Expert {
         }
     }
 }
+
+impl RopeView {
+    /// The view from the simulated cell's ground-truth message. The exit direction is that of
+    /// the rope's first segment, which sits radially in the hole.
+    pub fn from_ground_truth(gt: &shared_types::SimGroundTruthV1) -> Option<RopeView> {
+        let n = (gt.centreline_count as usize).min(shared_types::SIM_CENTRELINE_CAP);
+        if n < 3 {
+            return None;
+        }
+        let cl: Vec<[f64; 3]> = gt.centreline_m[..n].iter().map(|p| [p[0] as f64, p[1] as f64, p[2] as f64]).collect();
+        if !cl.iter().flatten().all(|v| v.is_finite()) {
+            return None;
+        }
+        let (dx, dy) = (cl[1][0] - cl[0][0], cl[1][1] - cl[0][1]);
+        Some(RopeView {
+            centreline_m: cl,
+            pole_xy_m: [gt.pole_x_m as f64, gt.pole_y_m as f64],
+            pole_radius_m: gt.pole_radius_m as f64,
+            diameter_m: gt.rope_diameter_m as f64,
+            exit_rad: dy.atan2(dx),
+        })
+    }
+}

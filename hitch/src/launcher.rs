@@ -30,6 +30,8 @@ pub struct UpOptions {
     pub verbose: bool,
     /// Where the `hitch-<process>` binaries are (default: next to `hitch`).
     pub bin_dir: PathBuf,
+    /// Stop the set when this process exits with status 0 by itself.
+    pub until_exit: Option<String>,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
@@ -97,6 +99,7 @@ fn process_id(name: &str) -> ProcessId {
         "perception" => ProcessId::Perception,
         "inference" => ProcessId::Inference,
         "sim" => ProcessId::Sim,
+        "expert" => ProcessId::Expert,
         _ => ProcessId::Servo,
     }
 }
@@ -276,8 +279,16 @@ pub fn up(opts: &UpOptions) -> anyhow::Result<UpOutcome> {
     let mut status_every = hitch_runtime::Every::new(config.launcher.status_period_ms * 1_000_000);
     let mut cleanup_every = hitch_runtime::Every::new(1_000_000_000);
 
+    let mut finished = false;
+    if let Some(name) = &opts.until_exit {
+        anyhow::ensure!(set.iter().any(|s| s.name == name.as_str()), "--until-exit {name}: no such enabled process in this config");
+    }
     loop {
         if shutdown_requested() {
+            break;
+        }
+        if finished {
+            request_shutdown();
             break;
         }
         if opts.duration.is_some_and(|d| start.elapsed() >= d) {
@@ -301,6 +312,10 @@ pub fn up(opts: &UpOptions) -> anyhow::Result<UpOutcome> {
             if let Some(child) = s.child.as_mut() {
                 if let Some(exit) = child.try_wait()? {
                     let how = describe_exit(exit);
+                    if exit.success() && opts.until_exit.as_deref() == Some(s.name) {
+                        eprintln!("hitch up: {} (pid {}) finished; stopping the set", s.name, s.pid);
+                        finished = true;
+                    }
                     s.child = None;
                     s.last_exit = Some(how.clone());
                     if s.policy.should_restart(exit.success(), s.restarts) {

@@ -31,6 +31,10 @@ enum Cmd {
         /// No status lines and no latency summary.
         #[arg(long)]
         quiet: bool,
+        /// Stop the set once this process has exited by itself with status 0 (e.g. `expert`
+        /// when the tie is finished).
+        #[arg(long)]
+        until_exit: Option<String>,
     },
     /// Health of a running process set (from its heartbeats).
     Status {
@@ -217,7 +221,7 @@ fn main() -> ExitCode {
 
 fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     match cli.command {
-        Cmd::Up { config, check_config, duration_s, run_dir, quiet } => {
+        Cmd::Up { config, check_config, duration_s, run_dir, quiet, until_exit } => {
             if check_config {
                 return Ok(match Config::load(&config) {
                     Ok(_) => {
@@ -240,9 +244,14 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 duration: duration_s.map(Duration::from_secs_f64),
                 verbose: !quiet,
                 bin_dir,
+                until_exit,
             };
             let outcome = hitch::launcher::up(&opts)?;
             if !quiet {
+                // What the action source reported (the expert writes it when the tie is over).
+                if let Ok(text) = std::fs::read_to_string(outcome.run_dir.join("outcome.json")) {
+                    println!("\noutcome ({}):\n{text}", outcome.run_dir.join("outcome.json").display());
+                }
                 println!("\nlatency summary ({}):", outcome.run_dir.display());
                 match hitch::latency_report(&outcome.run_dir) {
                     Ok(r) => print!("{r}"),

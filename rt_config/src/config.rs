@@ -43,6 +43,9 @@ pub struct Config {
     pub inference: InferenceConfig,
     #[serde(default)]
     pub servo: ServoConfig,
+    /// The scripted expert as the action source (simulated cell only: it reads ground truth).
+    #[serde(default)]
+    pub expert: ExpertConfig,
     /// The simulated cell (`hitch sim`); absent = no simulated cell in this set.
     #[serde(default)]
     pub sim: SimConfig,
@@ -358,9 +361,62 @@ pub struct ServoConfig {
     /// all the way. At most a quarter of the period.
     #[serde(default)]
     pub spin_us: u64,
+    /// Height of the grasped rope point above its pick and place points during the transport,
+    /// m. Low (a few mm: the rope drags) lets a transport pass under a suspended strand.
+    #[serde(default = "default_lift_m")]
+    pub lift_m: f64,
     #[serde(default)]
     pub rt: RtConfig,
     pub restart: Option<RestartPolicy>,
+}
+
+fn default_lift_m() -> f64 {
+    0.06
+}
+
+/// `[expert]`: the scripted expert process (`hitch-expert`) as the action source in place of
+/// the policy; it reads the simulated cell's ground truth, so only with `[sim]`.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct ExpertConfig {
+    #[serde(default)]
+    pub enabled: bool,
+    /// After the servo reports the arm settled, the rope is left this long before the
+    /// observation (keypoints and ground truth captured after it) is used, ms.
+    #[serde(default = "default_expert_settle_ms")]
+    pub settle_ms: u64,
+    /// The episode ends (not tied) after this many actions.
+    #[serde(default = "default_expert_max_actions")]
+    pub max_actions: u32,
+    /// Run-time budget of one action from publish to the servo's "done", ms.
+    #[serde(default = "default_expert_action_timeout_ms")]
+    pub action_timeout_ms: u64,
+    #[serde(default)]
+    pub rt: RtConfig,
+    pub restart: Option<RestartPolicy>,
+}
+
+fn default_expert_settle_ms() -> u64 {
+    500
+}
+fn default_expert_max_actions() -> u32 {
+    12
+}
+fn default_expert_action_timeout_ms() -> u64 {
+    60_000
+}
+
+impl Default for ExpertConfig {
+    fn default() -> Self {
+        ExpertConfig {
+            enabled: false,
+            settle_ms: default_expert_settle_ms(),
+            max_actions: default_expert_max_actions(),
+            action_timeout_ms: default_expert_action_timeout_ms(),
+            rt: RtConfig::default(),
+            restart: None,
+        }
+    }
 }
 
 fn default_servo_rate() -> u32 {
@@ -402,6 +458,7 @@ impl Default for ServoConfig {
             status_period_ms: default_status_period_ms(),
             tcp_offset_m: default_tcp_offset_m(),
             spin_us: 0,
+            lift_m: default_lift_m(),
             rt: RtConfig::default(),
             restart: None,
         }
@@ -514,7 +571,7 @@ impl Default for SimConfig {
 
 /// The processes of the set, in start order (the simulated cell first: it is the robot and the
 /// camera the others connect to).
-pub const PROCESS_NAMES: [&str; 5] = ["sim", "capture", "perception", "inference", "servo"];
+pub const PROCESS_NAMES: [&str; 6] = ["sim", "capture", "perception", "inference", "expert", "servo"];
 
 impl Config {
     /// Reads, parses and validates a config file.
@@ -639,6 +696,24 @@ impl Config {
         if !(s.tcp_offset_m.is_finite() && (0.0..=0.5).contains(&s.tcp_offset_m)) {
             return err("servo.tcp_offset_m", format!("{} is outside 0..=0.5", s.tcp_offset_m));
         }
+        if !(s.lift_m.is_finite() && (0.0..=0.3).contains(&s.lift_m)) {
+            return err("servo.lift_m", format!("{} is outside 0..=0.3", s.lift_m));
+        }
+
+        let e = &self.expert;
+        check_rt("expert.rt", &e.rt)?;
+        if let Some(r) = &e.restart {
+            check_restart("expert.restart", r)?;
+        }
+        in_range("expert.settle_ms", e.settle_ms, 0, 10_000)?;
+        in_range("expert.max_actions", e.max_actions as u64, 1, 100)?;
+        in_range("expert.action_timeout_ms", e.action_timeout_ms, 1_000, 600_000)?;
+        if e.enabled && !self.sim.enabled {
+            return err("expert.enabled", "the expert reads the simulated cell's ground truth: it needs [sim] enabled".into());
+        }
+        if e.enabled && self.inference.enabled {
+            return err("expert.enabled", "one action source at a time: disable [inference] to use the expert".into());
+        }
 
         let sim = &self.sim;
         check_rt("sim.rt", &sim.rt)?;
@@ -693,6 +768,7 @@ impl Config {
             "inference" => self.inference.restart,
             "servo" => self.servo.restart,
             "sim" => self.sim.restart,
+            "expert" => self.expert.restart,
             _ => None,
         };
         own.unwrap_or(self.launcher.restart)
@@ -705,6 +781,7 @@ impl Config {
             "inference" => self.inference.enabled,
             "servo" => self.servo.enabled,
             "sim" => self.sim.enabled,
+            "expert" => self.expert.enabled,
             _ => false,
         }
     }

@@ -71,6 +71,7 @@ pub fn rt_settings<'a>(config: &'a Config, name: &str) -> &'a RtConfig {
         "perception" => &config.perception.rt,
         "inference" => &config.inference.rt,
         "sim" => &config.sim.rt,
+        "expert" => &config.expert.rt,
         _ => &config.servo.rt,
     }
 }

@@ -260,7 +260,7 @@ fn run_robot(
     use shared_types::{HeartbeatV1, RobotStateV1};
     let cfg = ctx.config.servo.clone();
     let model = ur_kinematics::UrModel::ur10e().with_tool(nalgebra::Isometry3::translation(0.0, 0.0, cfg.tcp_offset_m));
-    let params = motion::MotionParams::default();
+    let params = motion::MotionParams { lift_m: cfg.lift_m, ..motion::MotionParams::default() };
     let hb_sub = ctx.bus.subscriber::<HeartbeatV1>(services::HEARTBEAT)?;
     let mut state_pub = ctx.bus.publisher::<RobotStateV1>(services::ROBOT_STATE)?;
     let max_age_ns = cfg.max_observation_age_ms * 1_000_000;

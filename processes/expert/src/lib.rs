@@ -1,0 +1,273 @@
+//! The expert process (`hitch-expert`): on the simulated cell, the scripted ground-truth expert
+//! (`hitch_demos::expert`) is the action source in place of the policy, speaking Algorithm 1's
+//! protocol with the servo exactly as inference will:
+//!
+//! 1. wait until the servo reports the arm settled at the observation pose
+//!    (`ExecutionStatusV1::settled`, `t_settled_ns`, `last_completed_action_seq` = our last);
+//! 2. let the rope settle `expert.settle_ms`, then take the first keypoint set and ground truth
+//!    captured after that;
+//! 3. check the last phase took (retry or give up), plan the next action from ground truth,
+//!    label it in the observation (pick = nearest keypoint, place = pixel) and publish one
+//!    `ActionV1` (seq after the servo's last handled, time of validity = the keypoint set's);
+//! 4. wait for the servo's outcome for that seq; done → 1, rejected/failed/timeout → stop.
+//!
+//! When the expert is done (or gives up) it checks the hitch on ground truth, writes
+//! `<run_dir>/outcome.json`, prints it, and exits 0 (`hitch up --until-exit expert` then stops
+//! the set). Stages: `input_age` (keypoints at decision), `plan`, `action` (publish → done).
+
+use hitch_bus::shutdown_requested;
+use hitch_demos::expert::{diagram, Expert, ExpertParams, RopeView};
+use hitch_runtime::Context;
+use rt_config::clock::monotonic_ns;
+use serde::Serialize;
+use shared_types::{services, ActionStatus, ActionV1, ExecOutcome, ExecutionStatusV1, HealthState, KeypointSetV1, KeypointStatus, SimGroundTruthV1};
+use std::time::Duration;
+
+#[derive(Debug, Clone, Serialize)]
+pub struct ActionRecord {
+    pub seq: u64,
+    pub phase: &'static str,
+    pub keypoints_seq: u64,
+    pub pick_index: Option<u32>,
+    pub pick_keypoint_distance_m: Option<f64>,
+    pub theta_deg: f64,
+    pub outcome: String,
+    pub duration_s: f64,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct Outcome {
+    pub formed: bool,
+    pub valid: bool,
+    pub winding_turns: Option<f64>,
+    pub tail_m: Option<f64>,
+    pub actions: u32,
+    pub retries: u32,
+    pub stop: Option<String>,
+    pub seed: u64,
+    pub elapsed_s: f64,
+    pub action_log: Vec<ActionRecord>,
+}
+
+enum State {
+    /// Waiting for the servo to be settled with our last action (0 = none) completed.
+    WaitSettled { after_seq: u64 },
+    /// Settled at `t_ns`; waiting for an observation captured after `t_ns + settle`.
+    Observe { not_before_ns: u64, after_action: bool },
+    /// Action `seq` published at `t_ns`.
+    Executing { seq: u64, t_ns: u64 },
+}
+
+fn nearest(kp: &KeypointSetV1, p: [f64; 3]) -> Option<(u32, f64)> {
+    if kp.status_code() != KeypointStatus::Valid {
+        return None;
+    }
+    (0..(kp.count as usize).min(shared_types::KEYPOINT_CAPACITY))
+        .map(|i| {
+            let q = kp.positions_base_m[i];
+            (i as u32, ((q[0] as f64 - p[0]).powi(2) + (q[1] as f64 - p[1]).powi(2) + (q[2] as f64 - p[2]).powi(2)).sqrt())
+        })
+        .min_by(|a, b| a.1.total_cmp(&b.1))
+}
+
+/// Pixel of a base-frame point in the keypoint set's camera.
+fn pixel(kp: &KeypointSetV1, p: [f64; 3]) -> Option<[f64; 2]> {
+    let t = &kp.base_from_camera;
+    let d = [p[0] - t.translation_m[0], p[1] - t.translation_m[1], p[2] - t.translation_m[2]];
+    let r = &t.rotation;
+    let pc = [
+        r[0][0] * d[0] + r[1][0] * d[1] + r[2][0] * d[2],
+        r[0][1] * d[0] + r[1][1] * d[1] + r[2][1] * d[2],
+        r[0][2] * d[0] + r[1][2] * d[1] + r[2][2] * d[2],
+    ];
+    hitch_perception::segment::project(&kp.intrinsics, pc)
+}
+
+pub fn run(ctx: &mut Context) -> anyhow::Result<()> {
+    let cfg = ctx.config.expert.clone();
+    let keypoints = ctx.bus.subscriber::<KeypointSetV1>(services::KEYPOINTS)?;
+    let truth = ctx.bus.subscriber::<SimGroundTruthV1>(services::SIM_GROUND_TRUTH)?;
+    let status = ctx.bus.subscriber::<ExecutionStatusV1>(services::EXEC_STATUS)?;
+    let mut actions = ctx.bus.publisher::<ActionV1>(services::ACTION)?;
+    let mut heartbeat = ctx.heartbeat()?;
+    let mut flush = ctx.flush_schedule();
+    let st_in = ctx.hist.stage("input_age")?;
+    let st_plan = ctx.hist.stage("plan")?;
+    let st_action = ctx.hist.stage("action")?;
+    heartbeat.set(HealthState::Starting, "waiting for the servo to settle");
+    let settle_ns = cfg.settle_ms * 1_000_000;
+    let timeout_ns = cfg.action_timeout_ms * 1_000_000;
+    let t_start = monotonic_ns();
+    // The last of each input (ground truth is ~3 KB, keypoint sets ~1.5 KB).
+    let mut gt: Box<SimGroundTruthV1> = Box::new(unsafe { std::mem::zeroed() });
+    let mut kp: Box<KeypointSetV1> = Box::new(unsafe { std::mem::zeroed() });
+    let mut es: Option<ExecutionStatusV1> = None;
+    let mut expert: Option<Expert> = None;
+    let mut state = State::WaitSettled { after_seq: 0 };
+    let mut log: Vec<ActionRecord> = Vec::new();
+    let mut stop: Option<String> = None;
+
+    let finished = loop {
+        if shutdown_requested() {
+            break false;
+        }
+        keypoints.wait(Duration::from_millis(10))?;
+        while let Some(k) = keypoints.receive()? {
+            heartbeat.inputs_received += 1;
+            heartbeat.last_input_seq = k.header.seq;
+            *kp = *k;
+        }
+        while let Some(g) = truth.receive()? {
+            *gt = *g;
+        }
+        while let Some(s) = status.receive()? {
+            es = Some(*s);
+        }
+        let now = monotonic_ns();
+        let _ = heartbeat.tick(now);
+        if flush.due(now) {
+            let _ = ctx.hist.flush();
+        }
+        match state {
+            State::WaitSettled { after_seq } => {
+                if let Some(s) = es.filter(|s| s.settled == 1 && s.t_settled_ns != 0 && s.last_completed_action_seq == after_seq) {
+                    // Our seq continues after whatever the servo handled last (a restarted
+                    // expert, or inference earlier in the same servo's life).
+                    actions.resume_after(s.action_seq);
+                    state = State::Observe { not_before_ns: s.t_settled_ns + settle_ns, after_action: after_seq != 0 };
+                    heartbeat.set(HealthState::Ok, "observing");
+                }
+            }
+            State::Observe { not_before_ns, after_action } => {
+                let fresh = kp.header.t_capture_ns > not_before_ns && gt.header.t_capture_ns > not_before_ns && kp.header.seq != 0;
+                if !fresh {
+                    continue;
+                }
+                let t0 = monotonic_ns();
+                ctx.hist.record(st_in, t0.saturating_sub(kp.header.t_capture_ns));
+                let Some(view) = RopeView::from_ground_truth(&gt) else {
+                    stop = Some("ground truth without a usable centreline".into());
+                    break true;
+                };
+                let ex = expert.get_or_insert_with(|| Expert::new(ExpertParams::default(), gt.seed));
+                if after_action {
+                    if let Err(e) = ex.observe(&view) {
+                        stop = Some(format!("{e:?}"));
+                        break true;
+                    }
+                }
+                if ex.actions >= cfg.max_actions {
+                    stop = Some(format!("{} actions without finishing", cfg.max_actions));
+                    break true;
+                }
+                let a = match ex.next_action(&view) {
+                    Ok(Some(a)) => a,
+                    Ok(None) => break true,
+                    Err(e) => {
+                        stop = Some(format!("{e:?}"));
+                        break true;
+                    }
+                };
+                let near = nearest(&kp, a.pick_m);
+                let uv = pixel(&kp, a.place_m);
+                let published = actions.publish(|m| {
+                    m.header.t_capture_ns = kp.header.t_capture_ns;
+                    m.frame_seq = kp.frame_seq;
+                    m.keypoints_seq = kp.header.seq;
+                    m.status = ActionStatus::Valid as u32;
+                    m.pick_index = near.map_or(u32::MAX, |n| n.0);
+                    m.pick_position_base_m = a.pick_m.map(|v| v as f32);
+                    m.grasp_yaw_rad = a.grasp_yaw_rad as f32;
+                    m.rotation_theta_rad = a.theta_rad as f32;
+                    m.place_pixel_uv = uv.map_or([f32::NAN; 2], |p| [p[0] as f32, p[1] as f32]);
+                    m.place_position_base_m = a.place_m.map(|v| v as f32);
+                    m.pick_confidence = 1.0;
+                    m.place_confidence = 1.0;
+                    m.detail.set(a.phase.name());
+                });
+                let published_seq = match published {
+                    Ok(s) => s,
+                    Err(e) => {
+                        stop = Some(format!("cannot publish the action: {e}"));
+                        break true;
+                    }
+                };
+                heartbeat.outputs_published += 1;
+                ctx.hist.record(st_plan, monotonic_ns() - t0);
+                log.push(ActionRecord {
+                    seq: published_seq,
+                    phase: a.phase.name(),
+                    keypoints_seq: kp.header.seq,
+                    pick_index: near.map(|n| n.0),
+                    pick_keypoint_distance_m: near.map(|n| n.1),
+                    theta_deg: a.theta_rad.to_degrees(),
+                    outcome: "in progress".into(),
+                    duration_s: 0.0,
+                });
+                eprintln!("hitch-expert: action {published_seq} ({}) from keypoint set {}", a.phase.name(), kp.header.seq);
+                state = State::Executing { seq: published_seq, t_ns: monotonic_ns() };
+            }
+            State::Executing { seq, t_ns } => {
+                let s = es.filter(|s| s.action_seq == seq);
+                let outcome = s.map(|s| ExecOutcome::from_u32(s.outcome));
+                let rec = log.last_mut();
+                match outcome {
+                    Some(ExecOutcome::Done) => {
+                        ctx.hist.record(st_action, now - t_ns);
+                        if let Some(r) = rec {
+                            r.outcome = "done".into();
+                            r.duration_s = (now - t_ns) as f64 * 1e-9;
+                        }
+                        state = State::WaitSettled { after_seq: seq };
+                    }
+                    Some(o @ (ExecOutcome::Rejected | ExecOutcome::Failed)) => {
+                        let why = format!("servo: action {seq} {o:?} ({})", s.map(|s| s.detail.as_str().to_string()).unwrap_or_default());
+                        if let Some(r) = rec {
+                            r.outcome = why.clone();
+                        }
+                        stop = Some(why);
+                        break true;
+                    }
+                    _ if now - t_ns > timeout_ns => {
+                        stop = Some(format!("servo: no outcome for action {seq} within {} ms", cfg.action_timeout_ms));
+                        break true;
+                    }
+                    _ => {}
+                }
+            }
+        }
+    };
+    if finished {
+        // The rope as it lies now (ground truth is 50 Hz).
+        std::thread::sleep(Duration::from_millis(100));
+        while let Some(g) = truth.receive()? {
+            *gt = *g;
+        }
+        let d = RopeView::from_ground_truth(&gt).and_then(|v| diagram(&v));
+        let (actions_n, retries) = expert.as_ref().map_or((0, 0), |e| (e.actions, e.retries));
+        let out = Outcome {
+            formed: d.as_ref().is_some_and(|d| d.valid && d.half_hitch),
+            valid: d.as_ref().is_some_and(|d| d.valid),
+            winding_turns: d.as_ref().map(|d| d.winding_turns),
+            tail_m: d.as_ref().and_then(|d| d.tail_m),
+            actions: actions_n,
+            retries,
+            stop,
+            seed: gt.seed,
+            elapsed_s: (monotonic_ns() - t_start) as f64 * 1e-9,
+            action_log: log,
+        };
+        let text = serde_json::to_string_pretty(&out)?;
+        println!("hitch-expert: outcome {}", serde_json::to_string(&out)?);
+        if let Some(dir) = &ctx.run_dir {
+            std::fs::write(dir.join("outcome.json"), &text)?;
+        }
+        heartbeat.set(HealthState::Stopping, if out.formed { "half hitch formed" } else { "not tied" });
+        let _ = heartbeat.send_now();
+    } else {
+        heartbeat.set(HealthState::Stopping, "termination requested");
+        let _ = heartbeat.send_now();
+    }
+    ctx.hist.flush()?;
+    Ok(())
+}
