@@ -476,12 +476,12 @@ fn label_of(cfg: &DemoConfig, obs: &Observer, a: &ExpertAction) -> ActionLabel {
     }
 }
 
-/// The stratum of episode `i`: uncrossed and crossed alternate (stratified), unless the config
-/// fixes one.
-pub fn stratum_of(cfg: &SimConfig, i: u32) -> InitialStratum {
+/// The stratum of the episode with `seed`: odd seeds uncrossed, even seeds crossed (stratified,
+/// and an episode is reproduced from its seed alone), unless the config fixes one.
+pub fn stratum_of(cfg: &SimConfig, seed: u64) -> InitialStratum {
     match cfg.initial_state {
         InitialStratum::Random => {
-            if i % 2 == 0 {
+            if seed % 2 == 1 {
                 InitialStratum::Uncrossed
             } else {
                 InitialStratum::Crossed
@@ -517,7 +517,7 @@ pub fn generate(cfg: &DemoConfig, n: u32, seed: u64, out: &Path, workers: usize,
                     break;
                 }
                 let dir: PathBuf = out.join(format!("episode_{i:04}"));
-                let r = run_episode(cfg, i, seed + i as u64, stratum_of(&cfg.sim, i), Some(&dir));
+                let r = run_episode(cfg, i, seed + i as u64, stratum_of(&cfg.sim, seed + i as u64), Some(&dir));
                 if matches!(&r, Ok(e) if e.formed) {
                     formed.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
                 }

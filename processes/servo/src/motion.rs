@@ -44,8 +44,10 @@ impl Default for MotionParams {
             speed_m_s: 0.20,
             approach_speed_m_s: 0.08,
             yaw_rate_rad_s: 1.5,
-            accel_m_s2: 0.5,
-            yaw_accel_rad_s2: 0.9,
+            // 0.5 m/s² left joint 3 at 1.69 rad/s² (limit 1.4 × 1.2) on 2 of 30 demonstration
+            // episodes (crossed seeds 10, 14): the Cartesian bound is not a joint bound.
+            accel_m_s2: 0.4,
+            yaw_accel_rad_s2: 0.75,
             close_s: 0.5,
             open_s: 0.4,
             workspace_min_m: [0.2, -0.6, -0.01],
