@@ -96,16 +96,8 @@ pub fn rotation_bin_centre(b: u32, n: u32) -> f64 {
 
 /// Pixel of a base-frame point in a frame (pinhole; the sim camera has no distortion).
 pub fn project(frame: &RgbdFrameV1, p_base: [f64; 3]) -> Option<[f64; 2]> {
-    let t = &frame.base_from_camera;
-    let d = [p_base[0] - t.translation_m[0], p_base[1] - t.translation_m[1], p_base[2] - t.translation_m[2]];
-    let r = &t.rotation;
-    // camera ← base = Rᵀ.
-    let pc = [
-        r[0][0] * d[0] + r[1][0] * d[1] + r[2][0] * d[2],
-        r[0][1] * d[0] + r[1][1] * d[1] + r[2][1] * d[2],
-        r[0][2] * d[0] + r[1][2] * d[1] + r[2][2] * d[2],
-    ];
-    hitch_perception::segment::project(&frame.intrinsics, pc)
+    use hitch_perception::segment::{project, to_camera};
+    project(&frame.intrinsics, to_camera(&frame.base_from_camera, p_base))
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -540,4 +532,39 @@ pub fn generate(cfg: &DemoConfig, n: u32, seed: u64, out: &Path, workers: usize,
     std::fs::write(&tmp, serde_json::to_string_pretty(&m).map_err(|e| EpisodeError::Write(e.to_string()))?)?;
     std::fs::rename(&tmp, out.join("manifest.json"))?;
     Ok(m)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::f64::consts::FRAC_PI_2;
+
+    #[test]
+    fn rotation_bins_cover_the_range_and_their_centres_map_back() {
+        for n in [1, 2, 9, 16] {
+            assert_eq!(rotation_bin(-FRAC_PI_2, n), 0);
+            assert_eq!(rotation_bin(FRAC_PI_2, n), n - 1);
+            for b in 0..n {
+                let c = rotation_bin_centre(b, n);
+                assert!((-FRAC_PI_2..=FRAC_PI_2).contains(&c));
+                assert_eq!(rotation_bin(c, n), b);
+            }
+        }
+        assert_eq!(rotation_bin(0.0, 9), 4);
+        assert_eq!(rotation_bin(-10.0, 9), 0, "clamped");
+    }
+
+    #[test]
+    fn a_point_on_the_optical_axis_projects_to_the_principal_point() {
+        let mut f: Box<RgbdFrameV1> = unsafe { Box::new_zeroed().assume_init() };
+        f.intrinsics = hitch_sim::wrist_camera::intrinsics();
+        // Camera 0.6 m above (0.7, 0, 0) looking down: camera z = −base z, x = base x.
+        f.base_from_camera.rotation = [[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]];
+        f.base_from_camera.translation_m = [0.7, 0.0, 0.6];
+        let uv = project(&f, [0.7, 0.0, 0.0]).unwrap();
+        assert!((uv[0] - 319.5).abs() < 1e-9 && (uv[1] - 239.5).abs() < 1e-9, "{uv:?}");
+        let uv = project(&f, [0.76, 0.0, 0.0]).unwrap();
+        assert!((uv[0] - (319.5 + 605.0 * 0.1)).abs() < 1e-6, "{uv:?}");
+        assert!(project(&f, [0.7, 0.0, 1.0]).is_none(), "behind the camera");
+    }
 }

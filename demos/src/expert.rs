@@ -11,6 +11,8 @@
 use hitch_checker::{check_diagram, CheckParams, DiagramReport, Pole};
 use rt_config::rng::SplitMix64;
 use std::f64::consts::{FRAC_PI_2, PI, TAU};
+#[cfg(test)]
+use shared_types::SimGroundTruthV1;
 
 /// What the expert knows of the cell (ground truth; never the policy's input).
 #[derive(Debug, Clone)]
@@ -462,5 +464,105 @@ impl RopeView {
             diameter_m: gt.rope_diameter_m as f64,
             exit_rad: dy.atan2(dx),
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A rope from the hole straight out along the exit direction, then bending to one side.
+    fn view() -> RopeView {
+        let mut cl = Vec::new();
+        let (cx, cy, exit) = (0.7, 0.0, PI);
+        for i in 0..45 {
+            let s = i as f64 * 1.0 / 44.0;
+            let (r, a) = (0.02 + s * 0.5, exit + 2.5 * s);
+            cl.push([cx + r * a.cos(), cy + r * a.sin(), if s < 0.05 { 0.03 } else { 0.005 }]);
+        }
+        RopeView { centreline_m: cl, pole_xy_m: [cx, cy], pole_radius_m: 0.02, diameter_m: 0.01, exit_rad: exit }
+    }
+
+    #[test]
+    fn half_pi_wrap_keeps_a_line_direction() {
+        for a in [-3.0, -1.6, -0.3, 0.0, 1.2, 1.6, 3.1, 7.0] {
+            let w = wrap_half_pi(a);
+            assert!((-FRAC_PI_2..=FRAC_PI_2).contains(&w), "{a} → {w}");
+            // Same line: differs by a multiple of π.
+            let k = (a - w) / PI;
+            assert!((k - k.round()).abs() < 1e-9, "{a} → {w}");
+        }
+    }
+
+    #[test]
+    fn polyline_points_and_tangents_follow_arc_length() {
+        let pts = [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [1.0, 2.0, 0.0]];
+        let l = Polyline::new(&pts);
+        assert!((l.length_m() - 3.0).abs() < 1e-12);
+        let (p, t) = l.at(2.0);
+        assert!((p[0] - 1.0).abs() < 1e-12 && (p[1] - 1.0).abs() < 1e-12);
+        assert!((t[1] - 1.0).abs() < 1e-12);
+        assert_eq!(l.at(-1.0).0, [0.0, 0.0, 0.0]);
+        assert_eq!(l.at(9.0).0, [1.0, 2.0, 0.0]);
+    }
+
+    #[test]
+    fn every_action_is_in_the_policy_action_space_and_its_chord_clears_the_pole() {
+        let v = view();
+        let mut ex = Expert::new(ExpertParams::default(), 7);
+        let f = ex.frame(&v);
+        let min_d = f.radius_m + v.diameter_m / 2.0 + ex.p.clearance_m;
+        let a = ex.next_action(&v).unwrap().unwrap();
+        assert_eq!(a.phase, Phase::Lay);
+        for x in [a.grasp_yaw_rad, a.theta_rad] {
+            assert!((-FRAC_PI_2..=FRAC_PI_2).contains(&x));
+        }
+        assert!(f.chord_distance([a.pick_m[0], a.pick_m[1]], [a.place_m[0], a.place_m[1]]) >= min_d);
+        assert!((a.place_m[2] - 0.005).abs() < 1e-12, "placed on the table");
+        // The lay is judged by where the standing point went: unmoved, it is retried, then given up.
+        for attempt in 0..=ex.p.retries {
+            let r = ex.observe(&v);
+            if attempt < ex.p.retries {
+                assert!(r.is_ok());
+                let b = ex.next_action(&v).unwrap().unwrap();
+                assert_eq!(b.phase, Phase::Lay);
+                // A retry is jittered.
+                assert!((b.place_m[0] - a.place_m[0]).abs() + (b.place_m[1] - a.place_m[1]).abs() > 0.0);
+            } else {
+                assert!(matches!(r, Err(ExpertStop::PhaseFailed { phase: Phase::Lay, .. })));
+            }
+        }
+        assert!(ex.next_action(&v).unwrap().is_none(), "a given-up episode has no more actions");
+    }
+
+    #[test]
+    fn the_route_goes_round_the_pole_and_under_the_standing_part() {
+        let ex = Expert::new(ExpertParams::default(), 1);
+        let r = ex.route();
+        assert!(r.windows(2).all(|w| w[1].1 > w[0].1), "α increases along the route");
+        let last = r.last().unwrap();
+        assert!(last.1 > TAU, "the end goes past the standing part (α = 2π)");
+        // Where it crosses α = 2π it hugs the pole (under the strand hanging from the hole).
+        let at = r.iter().find(|w| w.1 >= TAU).unwrap();
+        assert!(at.0 < 0.07);
+    }
+
+    #[test]
+    fn the_view_from_ground_truth_takes_the_exit_from_the_first_segment() {
+        let mut gt: SimGroundTruthV1 = unsafe { std::mem::zeroed() };
+        let v = view();
+        for (i, p) in v.centreline_m.iter().enumerate() {
+            gt.centreline_m[i] = [p[0] as f32, p[1] as f32, p[2] as f32];
+        }
+        gt.centreline_count = v.centreline_m.len() as u32;
+        gt.pole_x_m = 0.7;
+        gt.pole_radius_m = 0.02;
+        gt.rope_diameter_m = 0.01;
+        let g = RopeView::from_ground_truth(&gt).unwrap();
+        assert!(wrap_pi(g.exit_rad - v.exit_rad).abs() < 0.2, "{} vs {}", g.exit_rad, v.exit_rad);
+        gt.centreline_m[3][1] = f32::NAN;
+        assert!(RopeView::from_ground_truth(&gt).is_none(), "a non-finite centreline is refused");
+        gt.centreline_count = 2;
+        assert!(RopeView::from_ground_truth(&gt).is_none());
     }
 }

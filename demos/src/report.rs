@@ -45,7 +45,7 @@ pub fn summary(m: &Manifest) -> String {
     let total = t(&|x| x.total_s);
     if total > 0.0 {
         out.push_str(&format!(
-            "time (summed over episodes, s): total {:.0}: physics {:.0} ({:.0} %), rendering {:.0} ({:.0} %), perception {:.1}, pull test {:.0}, writing {:.0}, controller + RTDE + servo {:.0}\n",
+            "time (summed over episodes, s): total {:.0}: physics {:.0} ({:.0} %), rendering {:.1} ({:.1} %), perception {:.2}, pull test {:.0}, writing {:.0}, controller + RTDE + servo {:.0}\n",
             total,
             t(&|x| x.physics_s),
             100.0 * t(&|x| x.physics_s) / total,

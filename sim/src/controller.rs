@@ -106,6 +106,8 @@ pub struct Controller {
     time_s: f64,
     cycle: u64,
     events: Vec<ControllerEvent>,
+    /// Wall time since the previous cycle when the host paced it (real-time mode), s.
+    wall_dt_s: f64,
 }
 
 impl Controller {
@@ -126,7 +128,17 @@ impl Controller {
             time_s: 0.0,
             cycle: 0,
             events: Vec::new(),
+            wall_dt_s: 0.0,
         }
+    }
+
+    /// Real-time mode: the wall time since the previous cycle. A real controller never runs
+    /// late; this one can (a loaded host), and then a client streaming on the wall clock has
+    /// moved on by several cycles' worth: the path sanity check judges a target's jump over
+    /// the time that really passed, never less than one cycle, so the sim's own lateness is
+    /// not the client's protective stop.
+    pub fn note_wall_elapsed(&mut self, s: f64) {
+        self.wall_dt_s = if s.is_finite() { s.max(0.0) } else { 0.0 };
     }
 
     pub fn q_rad(&self) -> [f64; 6] {
@@ -390,10 +402,12 @@ impl Controller {
             _ => self.q,
         };
         let step = ur_kinematics::max_joint_step_rad(&reference, &q_target);
-        if step / self.cfg.cycle_s > self.cfg.max_target_speed_rad_s {
+        let dt = self.cfg.cycle_s.max(self.wall_dt_s);
+        if step / dt > self.cfg.max_target_speed_rad_s {
             self.protective(format!(
-                "path sanity check: target jump of {step:.3} rad in one cycle ({:.0} rad/s)",
-                step / self.cfg.cycle_s
+                "path sanity check: target jump of {step:.3} rad in {:.1} ms ({:.0} rad/s)",
+                dt * 1e3,
+                step / dt
             ));
             return;
         }
@@ -494,5 +508,41 @@ impl Controller {
             Program::RtdeControl { .. } => Some("rtde_control"),
             Program::Robohitch { .. } => Some(hitch_rtde::CONTROL_PROGRAM_NAME),
         });
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn ctl() -> Controller {
+        Controller::new(ControllerConfig::default(), crate::robot_model())
+    }
+
+    #[test]
+    fn a_target_jump_is_a_protective_stop_unless_that_much_wall_time_passed() {
+        let mut c = ctl();
+        let mut q = c.q_rad();
+        q[5] += 0.076; // 38 rad/s over one 2 ms cycle
+        c.servo(q, 0.1, 300.0);
+        assert!(c.protective_stop(), "a jump the client could not have meant");
+
+        // The same jump after the sim itself ran 40 ms late: 1.9 rad/s of real time.
+        let mut c = ctl();
+        c.note_wall_elapsed(0.040);
+        c.servo(q, 0.1, 300.0);
+        assert!(!c.protective_stop());
+        // Lateness never excuses a real jump: 1 rad in 40 ms is 25 rad/s.
+        let mut c = ctl();
+        c.note_wall_elapsed(0.040);
+        let mut far = c.q_rad();
+        far[5] += 1.0;
+        c.servo(far, 0.1, 300.0);
+        assert!(c.protective_stop());
+        // Nor does a bogus elapsed time shrink the check below one cycle.
+        let mut c = ctl();
+        c.note_wall_elapsed(f64::NAN);
+        c.servo(q, 0.1, 300.0);
+        assert!(c.protective_stop());
     }
 }

@@ -138,8 +138,13 @@ pub fn run(ctx: &mut Context) -> anyhow::Result<()> {
     let mut flush = ctx.flush_schedule();
     let h_cycle = ctx.hist.stage("controller_cycle")?;
     let h_late = ctx.hist.stage("cycle_lateness")?;
+    let mut t_prev_cycle_ns = 0u64;
     while !hitch_bus::shutdown_requested() {
         let t0 = monotonic_ns();
+        if sim.realtime && t_prev_cycle_ns != 0 {
+            ctl.note_wall_elapsed((t0 - t_prev_cycle_ns) as f64 * 1e-9);
+        }
+        t_prev_cycle_ns = t0;
         let gripper_closed = server.cycle(|io| {
             ctl.step(io);
             gripper_closed(io.table)

@@ -72,15 +72,8 @@ fn nearest(kp: &KeypointSetV1, p: [f64; 3]) -> Option<(u32, f64)> {
 
 /// Pixel of a base-frame point in the keypoint set's camera.
 fn pixel(kp: &KeypointSetV1, p: [f64; 3]) -> Option<[f64; 2]> {
-    let t = &kp.base_from_camera;
-    let d = [p[0] - t.translation_m[0], p[1] - t.translation_m[1], p[2] - t.translation_m[2]];
-    let r = &t.rotation;
-    let pc = [
-        r[0][0] * d[0] + r[1][0] * d[1] + r[2][0] * d[2],
-        r[0][1] * d[0] + r[1][1] * d[1] + r[2][1] * d[2],
-        r[0][2] * d[0] + r[1][2] * d[1] + r[2][2] * d[2],
-    ];
-    hitch_perception::segment::project(&kp.intrinsics, pc)
+    use hitch_perception::segment::{project, to_camera};
+    project(&kp.intrinsics, to_camera(&kp.base_from_camera, p))
 }
 
 pub fn run(ctx: &mut Context) -> anyhow::Result<()> {

@@ -390,6 +390,12 @@ fn run_robot(
                         mode = Mode::Idle;
                         Command::hold(st.gripper_closed())
                     } else if src_age > hb_timeout_ns {
+                        // Once per event, not per cycle.
+                        eprintln!(
+                            "hitch-servo: command source {} silent for {} ms: stopping",
+                            source,
+                            if last_seen_ns[(*source).min(SOURCES - 1)] == 0 { "ever".to_string() } else { (src_age / 1_000_000).to_string() }
+                        );
                         mode = Mode::Stopping { why: ExecReason::HeartbeatTimeout };
                         phase = ExecPhase::Stopping;
                         Command::stop(st.gripper_closed(), 10.0)
