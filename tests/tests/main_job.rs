@@ -43,8 +43,10 @@ enabled = true
 [servo]
 robot_host = "{host}"
 lift_m = 0.004
-# A debug build on a shared 2-core CI machine: the sim can run late by tens of ms.
+# A debug build on a shared 2-core CI machine: the sim can run late by tens of ms and a process
+# can be starved for a few hundred (seen once here with another job saturating both cores).
 rtde_timeout_ms = 500
+heartbeat_timeout_ms = 1000
 
 [sim]
 enabled = true
