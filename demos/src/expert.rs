@@ -120,33 +120,17 @@ impl Default for ExpertParams {
     }
 }
 
-/// Pole frame: polar coordinates about the pole axis.
-#[derive(Debug, Clone, Copy)]
-pub struct Frame {
-    pub centre: [f64; 2],
-    pub radius_m: f64,
-    pub exit_rad: f64,
-    /// +1 counter-clockwise seen from above.
-    pub sense: f64,
-}
+/// Pole frame: polar coordinates about the pole axis (α from the exit direction, in the wrap
+/// sense) — the scripted tie's.
+pub use hitch_sim::scripted::PoleFrame as Frame;
 
-impl Frame {
-    pub fn xy(&self, rho: f64, alpha: f64) -> [f64; 2] {
-        let a = self.exit_rad + self.sense * alpha;
-        [self.centre[0] + rho * a.cos(), self.centre[1] + rho * a.sin()]
-    }
-    pub fn polar(&self, xy: [f64; 2]) -> (f64, f64) {
-        let (dx, dy) = (xy[0] - self.centre[0], xy[1] - self.centre[1]);
-        (dx.hypot(dy), wrap_pi((dy.atan2(dx) - self.exit_rad) * self.sense))
-    }
-    /// Distance from the pole axis of the segment a–b (table plane).
-    pub fn chord_distance(&self, a: [f64; 2], b: [f64; 2]) -> f64 {
-        let (ax, ay) = (a[0] - self.centre[0], a[1] - self.centre[1]);
-        let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
-        let l2 = dx * dx + dy * dy;
-        let t = if l2 > 0.0 { (-(ax * dx + ay * dy) / l2).clamp(0.0, 1.0) } else { 0.0 };
-        (ax + t * dx).hypot(ay + t * dy)
-    }
+/// Distance from the pole axis of the segment a–b (table plane).
+pub fn chord_distance(f: &Frame, a: [f64; 2], b: [f64; 2]) -> f64 {
+    let (ax, ay) = (a[0] - f.centre[0], a[1] - f.centre[1]);
+    let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
+    let l2 = dx * dx + dy * dy;
+    let t = if l2 > 0.0 { (-(ax * dx + ay * dy) / l2).clamp(0.0, 1.0) } else { 0.0 };
+    (ax + t * dx).hypot(ay + t * dy)
 }
 
 pub fn wrap_pi(a: f64) -> f64 {
@@ -349,7 +333,7 @@ impl Expert {
                         break;
                     }
                     let xy = f.xy(w.0 + jr, w.1 + ja);
-                    if f.chord_distance([pick[0], pick[1]], xy) >= min_d {
+                    if chord_distance(&f, [pick[0], pick[1]], xy) >= min_d {
                         best = Some(j);
                     }
                 }
@@ -364,7 +348,7 @@ impl Expert {
         self.phase = Some(phase);
         let (pick, tangent) = line.at(pick_arc);
         let place_xy = f.xy(target.0, target.1);
-        if f.chord_distance([pick[0], pick[1]], place_xy) < min_d {
+        if chord_distance(&f, [pick[0], pick[1]], place_xy) < min_d {
             return Err(ExpertStop::NoClearChord(phase));
         }
         let phi_pick = tangent[1].atan2(tangent[0]);
@@ -517,7 +501,7 @@ mod tests {
         for x in [a.grasp_yaw_rad, a.theta_rad] {
             assert!((-FRAC_PI_2..=FRAC_PI_2).contains(&x));
         }
-        assert!(f.chord_distance([a.pick_m[0], a.pick_m[1]], [a.place_m[0], a.place_m[1]]) >= min_d);
+        assert!(chord_distance(&f, [a.pick_m[0], a.pick_m[1]], [a.place_m[0], a.place_m[1]]) >= min_d);
         assert!((a.place_m[2] - 0.005).abs() < 1e-12, "placed on the table");
         // The lay is judged by where the standing point went: unmoved, it is retried, then given up.
         for attempt in 0..=ex.p.retries {

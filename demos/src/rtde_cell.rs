@@ -142,10 +142,10 @@ impl RtdeCell {
     /// (the controller cycles meanwhile; the rope is not stepped, so it does not matter how
     /// long the connection takes).
     pub fn start(world: World, q_initial_rad: [f64; 6], motion: MotionParams) -> Result<RtdeCell, RtdeCellError> {
-        let server = Server::start(ServerConfig { rtde_port: 0, dashboard_port: 0, script_port: 0, ..ServerConfig::default() })?;
+        let server = Server::start(ServerConfig { rtde_port: 0, dashboard_port: 0, script_port: 0, log_programs: false, ..ServerConfig::default() })?;
         let [rtde, _, script] = server.addrs();
         let model = hitch_sim::robot_model();
-        let ctl = Controller::new(ControllerConfig { q_initial_rad, ..ControllerConfig::default() }, model.clone());
+        let ctl = Controller::new(ControllerConfig { q_initial_rad, log_events: false, ..ControllerConfig::default() }, model.clone());
         let (to_servo, cmds) = channel();
         let (done_tx, done) = channel();
         let (ready_tx, ready) = channel();

@@ -31,6 +31,8 @@ pub struct ServerConfig {
     pub robot_model: String,
     pub cycle_hz: f64,
     pub max_clients: usize,
+    /// Log each program received on the script port (off for batch data generation).
+    pub log_programs: bool,
 }
 
 impl Default for ServerConfig {
@@ -45,6 +47,7 @@ impl Default for ServerConfig {
             robot_model: "UR10".to_string(),
             cycle_hz: 500.0,
             max_clients: 16,
+            log_programs: true,
         }
     }
 }
@@ -878,7 +881,9 @@ fn script_connection(sh: &Shared, mut stream: TcpStream, peer: SocketAddr) {
         let text = String::from_utf8_lossy(&carry[..valid]).into_owned();
         carry.drain(..valid);
         splitter.push(&text, |p| {
-            eprintln!("[rtde-server] {peer}: script {:?} received ({} bytes)", p.name, p.text.len());
+            if sh.cfg.log_programs {
+                eprintln!("[rtde-server] {peer}: script {:?} received ({} bytes)", p.name, p.text.len());
+            }
             sh.lock().scripts.push_back(p);
         });
     }

@@ -42,6 +42,8 @@ pub struct ControllerConfig {
     /// Path sanity check: a servo target implying more than this joint speed relative to the
     /// last target (or to the actual position for the first one) is a protective stop.
     pub max_target_speed_rad_s: f64,
+    /// Log routine events (program started/stopped); protective stops are always logged.
+    pub log_events: bool,
 }
 
 impl Default for ControllerConfig {
@@ -52,6 +54,7 @@ impl Default for ControllerConfig {
             q_initial_rad: [0.0, -1.9, 1.9, -1.570_796, -1.570_796, 0.0],
             servo_accel_rad_s2: 15.0,
             max_target_speed_rad_s: 20.0,
+            log_events: true,
         }
     }
 }
@@ -181,7 +184,11 @@ impl Controller {
     }
 
     fn event(&mut self, e: ControllerEvent) {
-        eprintln!("[sim-controller] t={:.3}s {e:?}", self.time_s);
+        // Program start/stop is routine in batch runs; everything else is always logged.
+        let routine = matches!(e, ControllerEvent::ProgramStarted(_) | ControllerEvent::ProgramStopped(_));
+        if self.cfg.log_events || !routine {
+            eprintln!("[sim-controller] t={:.3}s {e:?}", self.time_s);
+        }
         self.events.push(e);
     }
 

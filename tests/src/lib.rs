@@ -27,8 +27,10 @@ pub fn bin(name: &str) -> PathBuf {
 }
 
 /// A process-set config on an isolated bus, replaying `recording` at `rate_hz`.
-pub fn write_config(dir: &Path, bus: &BusConfig, recording: &Path, rate_hz: f64, extra: &str) -> PathBuf {
-    let text = format!(
+/// The `[bus]`, `[run]` and `[launcher]` tables every test set shares (isolated domain, run
+/// directory under `dir`, fast heartbeats and flushes).
+pub fn config_header(dir: &Path, bus: &BusConfig) -> String {
+    format!(
         r#"
 [bus]
 prefix = "{prefix}"
@@ -44,7 +46,16 @@ grace_period_ms = 1500
 health_timeout_ms = 500
 status_period_ms = 200
 restart = {{ policy = "on-failure", max_restarts = 3, backoff_ms = 100, backoff_max_ms = 1000 }}
+"#,
+        prefix = bus.prefix,
+        root = bus.root_path.display(),
+        runs = dir.join("runs").display(),
+    )
+}
 
+pub fn write_config(dir: &Path, bus: &BusConfig, recording: &Path, rate_hz: f64, extra: &str) -> PathBuf {
+    let text = format!(
+        r#"{header}
 [capture]
 source = "replay"
 replay = {{ path = "{rec}", rate_hz = {rate_hz}, loop_playback = true }}
@@ -57,9 +68,7 @@ rate_hz = 500
 robot_host = "none"
 {extra}
 "#,
-        prefix = bus.prefix,
-        root = bus.root_path.display(),
-        runs = dir.join("runs").display(),
+        header = config_header(dir, bus),
         rec = recording.display(),
         dir = dir.display(),
     );

@@ -15,22 +15,7 @@ use std::time::{Duration, Instant};
 
 fn config(dir: &std::path::Path, domain: &TestDomain, host: &str) -> std::path::PathBuf {
     let text = format!(
-        r#"
-[bus]
-prefix = "{prefix}"
-root_path = "{root}"
-
-[run]
-dir = "{runs}"
-histogram_flush_ms = 500
-heartbeat_period_ms = 50
-
-[launcher]
-grace_period_ms = 1500
-health_timeout_ms = 1000
-status_period_ms = 2000
-restart = {{ policy = "on-failure", max_restarts = 2, backoff_ms = 200, backoff_max_ms = 1000 }}
-
+        r#"{header}
 [capture]
 source = "sim"
 
@@ -56,9 +41,7 @@ bind_ip = "{host}"
 initial_state = "uncrossed"
 mujoco_plugin_dir = "{plugins}"
 "#,
-        prefix = domain.cfg.prefix,
-        root = domain.cfg.root_path.display(),
-        runs = dir.join("runs").display(),
+        header = hitch_tests::config_header(dir, &domain.cfg),
         plugins = concat!(env!("CARGO_MANIFEST_DIR"), "/../.native/mujoco_plugin"),
     );
     let p = dir.join("set.toml");
