@@ -249,6 +249,15 @@ impl Observer {
         Ok(())
     }
 
+    /// The keypoints of the last observation (none when perception said invalid).
+    fn keypoint_positions(&self) -> Vec<[f64; 3]> {
+        let k = &self.keypoints;
+        if k.status_code() != KeypointStatus::Valid {
+            return Vec::new();
+        }
+        k.positions_base_m[..k.count as usize].iter().map(|p| [p[0] as f64, p[1] as f64, p[2] as f64]).collect()
+    }
+
     fn nearest_keypoint(&self, p: [f64; 3]) -> Option<(u32, f64)> {
         let k = &self.keypoints;
         if k.status_code() != KeypointStatus::Valid {
@@ -336,7 +345,8 @@ pub fn run_episode(cfg: &DemoConfig, episode: u32, seed: u64, stratum: InitialSt
             stop = Some(format!("{} actions without finishing", cfg.max_actions));
             None
         } else {
-            match expert.next_action(&crate::cell::view(&cell.world)) {
+            let kps = obs.keypoint_positions();
+            match expert.next_action_with(&crate::cell::view(&cell.world), Some(&kps)) {
                 Ok(a) => a,
                 Err(e) => {
                     stop = Some(format!("{e:?}"));

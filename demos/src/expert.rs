@@ -90,6 +90,10 @@ pub struct ExpertParams {
     pub end_back_m: f64,
     /// Least distance of the gripper path (the rope centre under it) from the pole surface.
     pub clearance_m: f64,
+    /// With the observation's keypoints given, the pick moves to the rope point nearest the
+    /// keypoint nearest the wanted point when that keypoint is within this distance (so the
+    /// pick label — that keypoint — is where the expert really picked), m.
+    pub snap_max_m: f64,
     /// Retries per phase (each with a jittered target) before the episode gives up.
     pub retries: u32,
     pub jitter_rho_m: f64,
@@ -113,6 +117,7 @@ impl Default for ExpertParams {
             dress_m: 0.0,
             end_back_m: 0.015,
             clearance_m: 0.008,
+            snap_max_m: 0.04,
             retries: 2,
             jitter_rho_m: 0.006,
             jitter_alpha_rad: 6f64.to_radians(),
@@ -170,6 +175,27 @@ impl<'a> Polyline<'a> {
     pub fn length_m(&self) -> f64 {
         self.cum.last().copied().unwrap_or(0.0)
     }
+    /// Arc length of the point of the polyline between arc lengths `lo` and `hi` nearest `q`,
+    /// and its distance from `q`.
+    pub fn project_within(&self, q: [f64; 3], lo: f64, hi: f64) -> (f64, f64) {
+        let mut best = (f64::INFINITY, lo);
+        for i in 0..self.pts.len().saturating_sub(1) {
+            if self.cum[i + 1] < lo || self.cum[i] > hi {
+                continue;
+            }
+            let (a, b) = (self.pts[i], self.pts[i + 1]);
+            let d = [b[0] - a[0], b[1] - a[1], b[2] - a[2]];
+            let l2 = d[0] * d[0] + d[1] * d[1] + d[2] * d[2];
+            let t = if l2 > 0.0 { (((q[0] - a[0]) * d[0] + (q[1] - a[1]) * d[1] + (q[2] - a[2]) * d[2]) / l2).clamp(0.0, 1.0) } else { 0.0 };
+            let p = [a[0] + t * d[0], a[1] + t * d[1], a[2] + t * d[2]];
+            let e = dist3(&p, &q);
+            if e < best.0 {
+                best = (e, self.cum[i] + t * (self.cum[i + 1] - self.cum[i]));
+            }
+        }
+        (best.1.clamp(lo, hi), best.0)
+    }
+
     /// Point and unit tangent (towards the working end) at arc length `s`.
     pub fn at(&self, s: f64) -> ([f64; 3], [f64; 3]) {
         let n = self.pts.len();
@@ -230,15 +256,16 @@ pub struct Expert {
     phase: Option<Phase>,
     attempt: u32,
     rng: SplitMix64,
-    /// The target of the action in flight (for the progress check).
+    /// The target of the action in flight and the arc length it picked (progress check).
     target: Option<(f64, f64)>,
+    picked_arc_m: f64,
     pub actions: u32,
     pub retries: u32,
 }
 
 impl Expert {
     pub fn new(p: ExpertParams, seed: u64) -> Expert {
-        Expert { p, frame: None, phase: Some(Phase::Lay), attempt: 0, rng: SplitMix64::new(seed ^ 0x6578_7065_7274), target: None, actions: 0, retries: 0 }
+        Expert { p, frame: None, phase: Some(Phase::Lay), attempt: 0, rng: SplitMix64::new(seed ^ 0x6578_7065_7274), target: None, picked_arc_m: 0.0, actions: 0, retries: 0 }
     }
 
     /// The wrap sense (+1 counter-clockwise seen from above), once the first action chose it.
@@ -292,17 +319,47 @@ impl Expert {
 
     /// The next action for the rope as it is now, or `Ok(None)` when the tie is complete.
     pub fn next_action(&mut self, v: &RopeView) -> Result<Option<ExpertAction>, ExpertStop> {
+        self.next_action_with(v, None)
+    }
+
+    /// [`Expert::next_action`], picking at the observation's `keypoints` (base frame) where one
+    /// is near the wanted pick point (`snap_max_m`).
+    pub fn next_action_with(&mut self, v: &RopeView, keypoints: Option<&[[f64; 3]]>) -> Result<Option<ExpertAction>, ExpertStop> {
+        match self.plan(v, keypoints) {
+            // The snapped pick leaves no clear chord: pick where the expert wanted instead.
+            Err(ExpertStop::NoClearChord(_)) if keypoints.is_some() => self.plan(v, None),
+            r => r,
+        }
+    }
+
+    fn plan(&mut self, v: &RopeView, keypoints: Option<&[[f64; 3]]>) -> Result<Option<ExpertAction>, ExpertStop> {
         let f = self.frame(v);
         let Some(phase) = self.phase else { return Ok(None) };
         let line = Polyline::new(&v.centreline_m);
         let r = v.diameter_m / 2.0;
         let polar = unwrapped_alpha(v, &f);
-        let end_arc = (line.length_m() - self.p.end_back_m).max(0.0);
+        let snap_max_m = self.p.snap_max_m;
+        let snap = |arc: f64| -> f64 {
+            let Some(kps) = keypoints else { return arc };
+            let (p, _) = line.at(arc);
+            // Keypoints near the wanted point that lie on this stretch of rope (not on a strand
+            // crossing nearby): the one nearest along the rope. Never past the tip: the grasp
+            // needs rope on both sides of the jaws.
+            let (lo, hi) = ((arc - snap_max_m).max(0.0), (arc + snap_max_m).min(line.length_m() - 0.005));
+            kps.iter()
+                .filter(|k| dist3(k, &p) <= snap_max_m)
+                .map(|k| line.project_within(*k, lo, hi))
+                .filter(|&(_, off)| off <= r + 0.006)
+                .map(|(s, _)| s)
+                .min_by(|a, b| (a - arc).abs().total_cmp(&(b - arc).abs()))
+                .unwrap_or(arc)
+        };
+        let end_arc = snap((line.length_m() - self.p.end_back_m).max(0.0));
         let (jr, ja) = self.jitter();
         // The gripper path must clear the pole (the chord of the rope point under it).
         let min_d = f.radius_m + r + self.p.clearance_m;
         let (phase, pick_arc, target) = match phase {
-            Phase::Lay => (phase, self.p.lay_arc_m, (self.p.lay_rho_m + jr, ja)),
+            Phase::Lay => (phase, snap(self.p.lay_arc_m), (self.p.lay_rho_m + jr, ja)),
             Phase::Route(_) => {
                 let (pick, _) = line.at(end_arc);
                 // The end's own unwrapped angle: the polar angle of the vertex nearest the pick.
@@ -315,7 +372,7 @@ impl Expert {
                         Some(d) if d.valid && d.half_hitch => {
                             self.phase = if self.p.dress_m > 0.0 { Some(Phase::Dress) } else { None };
                             if self.phase.is_some() {
-                                self.next_action(v)
+                                self.plan(v, keypoints)
                             } else {
                                 Ok(None)
                             }
@@ -363,6 +420,7 @@ impl Expert {
         };
         let theta = wrap_pi(phi_place - phi_pick).clamp(-FRAC_PI_2, FRAC_PI_2);
         self.target = Some(target);
+        self.picked_arc_m = pick_arc;
         self.actions += 1;
         Ok(Some(ExpertAction {
             phase,
@@ -390,7 +448,7 @@ impl Expert {
         let (ok, why) = match phase {
             Phase::Lay => {
                 let line = Polyline::new(&v.centreline_m);
-                let (p, _) = line.at(self.p.lay_arc_m);
+                let (p, _) = line.at(self.picked_arc_m);
                 let t = self.target.unwrap_or((self.p.lay_rho_m, 0.0));
                 let want = f.xy(t.0, t.1);
                 let d = (p[0] - want[0]).hypot(p[1] - want[1]);

@@ -153,7 +153,12 @@ pub fn run(ctx: &mut Context) -> anyhow::Result<()> {
                     stop = Some(format!("{} actions without finishing", cfg.max_actions));
                     break true;
                 }
-                let a = match ex.next_action(&view) {
+                let kps: Vec<[f64; 3]> = if kp.status_code() == KeypointStatus::Valid {
+                    kp.positions_base_m[..(kp.count as usize).min(shared_types::KEYPOINT_CAPACITY)].iter().map(|p| [p[0] as f64, p[1] as f64, p[2] as f64]).collect()
+                } else {
+                    Vec::new()
+                };
+                let a = match ex.next_action_with(&view, Some(&kps)) {
                     Ok(Some(a)) => a,
                     Ok(None) => break true,
                     Err(e) => {
