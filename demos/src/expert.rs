@@ -578,6 +578,29 @@ mod tests {
     }
 
     #[test]
+    fn the_pick_moves_to_a_keypoint_on_the_same_stretch_of_rope_never_to_a_crossing_strand() {
+        let v = view();
+        let line = Polyline::new(&v.centreline_m);
+        let mut plain = Expert::new(ExpertParams::default(), 3);
+        let a = plain.next_action(&v).unwrap().unwrap();
+        // A keypoint 1.5 cm further along the rope (on its surface, 4 mm up), and one closer
+        // in space that belongs to another strand (1.5 cm above the rope: a crossing).
+        let (on, _) = line.at(a.pick_arc_m + 0.015);
+        let on = [on[0], on[1], on[2] + 0.004];
+        let crossing = [a.pick_m[0], a.pick_m[1], a.pick_m[2] + 0.015];
+        let far = [a.pick_m[0] + 0.2, a.pick_m[1], a.pick_m[2]];
+        let mut snapped = Expert::new(ExpertParams::default(), 3);
+        let b = snapped.next_action_with(&v, Some(&[crossing, on, far])).unwrap().unwrap();
+        assert!((b.pick_arc_m - (a.pick_arc_m + 0.015)).abs() < 1e-3, "{} vs {}", b.pick_arc_m, a.pick_arc_m);
+        assert!(dist3(&b.pick_m, &on) < 0.005, "the pick is on the rope under the keypoint");
+        // Only keypoints of other strands, or far away: the wanted point stands.
+        let mut alone = Expert::new(ExpertParams::default(), 3);
+        let c = alone.next_action_with(&v, Some(&[crossing, far])).unwrap().unwrap();
+        assert_eq!(c.pick_arc_m, a.pick_arc_m);
+        assert_eq!(c.place_m, a.place_m);
+    }
+
+    #[test]
     fn the_route_goes_round_the_pole_and_under_the_standing_part() {
         let ex = Expert::new(ExpertParams::default(), 1);
         let r = ex.route();
