@@ -64,6 +64,8 @@ pub enum PlanError {
     OutsideWorkspace { what: &'static str, p_m: [f64; 3] },
     #[error("{what} pose is not reachable: {why}")]
     Unreachable { what: &'static str, why: ur_kinematics::IkError },
+    #[error("{what}: no timing within the joint limits ({why})")]
+    Limits { what: &'static str, why: TargetError },
 }
 
 /// A TCP pose with the tool pointing down: position and yaw about the base z axis.
@@ -198,6 +200,78 @@ impl Plan {
         Sample { pose: last.to, gripper_closed: false, phase: ExecPhase::Return, done: true }
     }
 
+    /// Runs the whole plan at `dt_s` through the per-cycle joint limits (speed and, from the
+    /// previous cycle's joint velocity, acceleration, both × `margin` — use a stricter margin
+    /// than the loop's) and stretches each segment whose joints would exceed them by what the
+    /// worst excess needs (speed ∝ 1/T, acceleration ∝ 1/T²): the Cartesian speed and
+    /// acceleration bounds are not joint bounds near some poses. Repeats until every cycle
+    /// passes (at most 8 rounds). Returns the rounds that stretched something. Allocation-free;
+    /// ~9000 IK solutions a round for a typical action.
+    pub fn fit_to_joint_limits(&mut self, model: &UrModel, q_start: &[f64; 6], dt_s: f64, margin: f64) -> Result<u32, PlanError> {
+        const ROUNDS: u32 = 8;
+        for round in 0..=ROUNDS {
+            let mut q = *q_start;
+            let mut qd = [0.0; 6];
+            let mut t = 0.0;
+            // Per segment: the factor its duration needs (1 = within the limits).
+            let mut need = [1.0f64; MAX_SEGMENTS];
+            let mut worst: Option<(usize, TargetError)> = None;
+            loop {
+                t += dt_s;
+                let s = self.sample(t);
+                if s.done {
+                    break;
+                }
+                let q1 = model.ik_nearest(&s.pose.iso(), &q).map_err(|why| PlanError::Unreachable { what: phase_name(s.phase), why })?;
+                model.check_limits(&q1).map_err(|_| PlanError::Limits { what: phase_name(s.phase), why: TargetError::Limits })?;
+                let i = self.segment_at(t);
+                for j in 0..6 {
+                    let qd1 = (q1[j] - q[j]) / dt_s;
+                    let speed = qd1.abs() / (model.limits.qd_max_rad_s[j] * margin);
+                    let accel = ((qd1 - qd[j]).abs() / dt_s) / (model.limits.qdd_max_rad_s2[j] * margin);
+                    let k = speed.max(accel.sqrt());
+                    if k > need[i] {
+                        need[i] = k;
+                        worst = Some((
+                            i,
+                            if speed >= accel.sqrt() {
+                                TargetError::Jump { joint: j, step_rad: (q1[j] - q[j]).abs(), limit_rad: model.limits.qd_max_rad_s[j] * dt_s * margin }
+                            } else {
+                                TargetError::Accel { joint: j, accel_rad_s2: (qd1 - qd[j]).abs() / dt_s, limit_rad_s2: model.limits.qdd_max_rad_s2[j] * margin }
+                            },
+                        ));
+                    }
+                    qd[j] = qd1;
+                }
+                q = q1;
+            }
+            let Some((i, e)) = worst else { return Ok(round) };
+            if round == ROUNDS {
+                return Err(PlanError::Limits { what: phase_name(self.segs[i].phase), why: e });
+            }
+            for (seg, k) in self.segs[..self.n].iter_mut().zip(need) {
+                if k > 1.0 {
+                    let k = (k * 1.02).min(4.0);
+                    self.total_s += seg.duration_s * (k - 1.0);
+                    seg.duration_s *= k;
+                }
+            }
+        }
+        Ok(ROUNDS)
+    }
+
+    /// Index of the segment running at time `t_s`.
+    fn segment_at(&self, t_s: f64) -> usize {
+        let mut t = t_s.max(0.0);
+        for (i, s) in self.segments().iter().enumerate() {
+            if t <= s.duration_s {
+                return i;
+            }
+            t -= s.duration_s;
+        }
+        self.n.saturating_sub(1)
+    }
+
     /// Checks every segment end is reachable from `q_start` (IK chained nearest the last).
     pub fn check_reachable(&self, model: &UrModel, q_start: &[f64; 6]) -> Result<(), PlanError> {
         let mut q = *q_start;
@@ -293,6 +367,42 @@ mod tests {
         let closed: Vec<bool> = plan.segments().iter().map(|s| s.gripper_closed).collect();
         assert_eq!(closed, [false, false, true, true, true, true, false, false, false]);
         plan.check_reachable(&model(), &rt_config::SimConfig::default().q_initial_rad).unwrap();
+    }
+
+    /// Every 2 ms sample of `plan` through the loop's joint check at `margin`.
+    fn all_samples_pass(plan: &Plan, q0: &[f64; 6], margin: f64) -> Result<(), TargetError> {
+        let (mut q, mut qd, mut t) = (*q0, [0.0; 6], 0.0);
+        loop {
+            t += 0.002;
+            let s = plan.sample(t);
+            if s.done {
+                return Ok(());
+            }
+            (q, qd) = joint_target(&model(), &s.pose, &q, &qd, 0.002, margin)?;
+        }
+    }
+
+    #[test]
+    fn a_plan_too_fast_for_the_joints_is_stretched_until_every_cycle_passes() {
+        let q0 = rt_config::SimConfig::default().q_initial_rad;
+        // Five times the speeds and ten times the accelerations the defaults allow.
+        let p = MotionParams { speed_m_s: 1.0, yaw_rate_rad_s: 7.5, accel_m_s2: 4.0, yaw_accel_rad_s2: 7.5, ..MotionParams::default() };
+        let mut plan = Plan::new(start(), [0.7, 0.0, 0.005], 0.3, 1.2, [0.8, 0.2, 0.005], &p).unwrap();
+        assert!(all_samples_pass(&plan, &q0, 1.0).is_err(), "the test needs a plan that fails");
+        let before = plan.total_s;
+        let rounds = plan.fit_to_joint_limits(&model(), &q0, 0.002, 1.0).unwrap();
+        assert!(rounds > 0 && plan.total_s > before);
+        all_samples_pass(&plan, &q0, 1.0).unwrap();
+        // Still the same path: same poses at the segment ends.
+        let orig = Plan::new(start(), [0.7, 0.0, 0.005], 0.3, 1.2, [0.8, 0.2, 0.005], &p).unwrap();
+        for (a, b) in plan.segments().iter().zip(orig.segments()) {
+            assert_eq!((a.from, a.to, a.phase), (b.from, b.to, b.phase));
+        }
+        // A plan within the limits is left as it is.
+        let mut ok = Plan::new(start(), [0.7, 0.0, 0.005], 0.3, 0.5, [0.8, 0.2, 0.005], &MotionParams::default()).unwrap();
+        let t = ok.total_s;
+        assert_eq!(ok.fit_to_joint_limits(&model(), &q0, 0.002, 1.0).unwrap(), 0);
+        assert_eq!(ok.total_s, t);
     }
 
     #[test]

@@ -233,8 +233,11 @@ impl Execution {
     /// Plans from the arm's current pose (`state`) and checks the whole plan is reachable.
     pub fn new(model: &UrModel, state: &RobotState, pick_m: [f64; 3], grasp_yaw_rad: f64, theta_rad: f64, place_m: [f64; 3], p: &MotionParams) -> Result<Execution, LinkError> {
         let start = DownPose::from_iso(&vec_to_pose(&state.tcp_pose));
-        let plan = Plan::new(start, pick_m, grasp_yaw_rad, theta_rad, place_m, p)?;
+        let mut plan = Plan::new(start, pick_m, grasp_yaw_rad, theta_rad, place_m, p)?;
         plan.check_reachable(model, &state.q_rad)?;
+        // Margin 1.0: the loop checks every cycle at 1.2, so this leaves the controller's
+        // tracking 20 % of headroom.
+        plan.fit_to_joint_limits(model, &state.q_rad, 0.002, 1.0)?;
         // Starts from rest: executions begin only once the arm has settled.
         Ok(Execution {
             plan,
