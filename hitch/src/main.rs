@@ -258,7 +258,16 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                     Err(e) => println!("  {e:#}"),
                 }
             }
-            Ok(if outcome.clean { ExitCode::SUCCESS } else { ExitCode::from(1) })
+            // An action source that reported a tie that did not form makes the run a failure (3).
+            let tied = std::fs::read_to_string(outcome.run_dir.join("outcome.json"))
+                .ok()
+                .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+                .map(|v| v["formed"] == serde_json::Value::Bool(true));
+            Ok(match (outcome.clean, tied) {
+                (false, _) => ExitCode::from(1),
+                (true, Some(false)) => ExitCode::from(3),
+                _ => ExitCode::SUCCESS,
+            })
         }
         Cmd::Status { config } => {
             let cfg = Config::load(&config)?;
