@@ -201,7 +201,18 @@ impl World {
             InitialStratum::Random => InitialStratum::Uncrossed,
             s => s,
         };
-        let vertices = initial_centreline(&rope, &layout, stratum, &mut rng).ok_or(WorldError::NoInitialState(seed))?;
+        // Some exit directions leave no shape that fits the view (3 of 100 seeds): draw the
+        // exit again from the same stream (seeds that fit at once are unchanged).
+        let mut layout = layout;
+        let mut vertices = initial_centreline(&rope, &layout, stratum, &mut rng);
+        for _ in 0..4 {
+            if vertices.is_some() {
+                break;
+            }
+            layout.exit_angle_rad = std::f64::consts::PI + (rng.uniform() * 2.0 - 1.0) * 0.7;
+            vertices = initial_centreline(&rope, &layout, stratum, &mut rng);
+        }
+        let vertices = vertices.ok_or(WorldError::NoInitialState(seed))?;
         let xml = scene_xml(&rope, &layout, &vertices, phys);
         let model = Arc::new(MjModel::from_xml_string(&xml).map_err(|e| WorldError::Model(e.to_string()))?);
         let data = MjData::new(model.clone());
