@@ -94,6 +94,10 @@ pub struct ExpertParams {
     /// keypoint nearest the wanted point when that keypoint is within this distance (so the
     /// pick label — that keypoint — is where the expert really picked), m.
     pub snap_max_m: f64,
+    /// Where the servo accepts pick and place points (its `MotionParams` workspace), x and y, m:
+    /// an end lying outside is picked further back along the rope, inside.
+    pub workspace_min_xy_m: [f64; 2],
+    pub workspace_max_xy_m: [f64; 2],
     /// Retries per phase (each with a jittered target) before the episode gives up.
     pub retries: u32,
     pub jitter_rho_m: f64,
@@ -118,6 +122,8 @@ impl Default for ExpertParams {
             end_back_m: 0.015,
             clearance_m: 0.008,
             snap_max_m: 0.04,
+            workspace_min_xy_m: [0.22, -0.58],
+            workspace_max_xy_m: [1.18, 0.58],
             retries: 2,
             jitter_rho_m: 0.006,
             jitter_alpha_rad: 6f64.to_radians(),
@@ -354,12 +360,29 @@ impl Expert {
                 .min_by(|a, b| (a - arc).abs().total_cmp(&(b - arc).abs()))
                 .unwrap_or(arc)
         };
-        let end_arc = snap((line.length_m() - self.p.end_back_m).max(0.0));
+        let inside = |arc: f64| {
+            let (p, _) = line.at(arc);
+            (0..2).all(|i| p[i] >= self.p.workspace_min_xy_m[i] && p[i] <= self.p.workspace_max_xy_m[i])
+        };
+        let mut end_arc = snap((line.length_m() - self.p.end_back_m).max(0.0));
+        // An end out of the arm's workspace: the nearest point back along the rope that is in
+        // it (the end trails behind the carry).
+        while !inside(end_arc) && end_arc > line.length_m() - 0.3 {
+            end_arc -= 0.01;
+        }
         let (jr, ja) = self.jitter();
         // The gripper path must clear the pole (the chord of the rope point under it).
         let min_d = f.radius_m + r + self.p.clearance_m;
         let (phase, pick_arc, target) = match phase {
-            Phase::Lay => (phase, snap(self.p.lay_arc_m), (self.p.lay_rho_m + jr, ja)),
+            Phase::Lay => {
+                let arc = snap(self.p.lay_arc_m);
+                // The rope is anchored in the hole: the picked point can go at most its arc
+                // from where the rope leaves the pole; 95 % of that keeps the grasp from being
+                // pulled out by the anchor (a snapped pick can be 4 cm shorter).
+                let exit_arc = polar.iter().position(|&(rho, _)| rho > f.radius_m).map(|i| line.cum[i]).unwrap_or(0.0);
+                let reach = f.radius_m + 0.95 * (arc - exit_arc).max(0.0);
+                (phase, arc, (self.p.lay_rho_m.min(reach) + jr, ja))
+            }
             Phase::Route(_) => {
                 let (pick, _) = line.at(end_arc);
                 // The end's own unwrapped angle: the polar angle of the vertex nearest the pick.
