@@ -390,12 +390,12 @@ fn run_robot(
                         mode = Mode::Idle;
                         Command::hold(st.gripper_closed())
                     } else if src_age > hb_timeout_ns {
-                        // Once per event, not per cycle.
-                        eprintln!(
-                            "hitch-servo: command source {} silent for {} ms: stopping",
-                            source,
-                            if last_seen_ns[(*source).min(SOURCES - 1)] == 0 { "ever".to_string() } else { (src_age / 1_000_000).to_string() }
-                        );
+                        // Once per event, not per cycle; no allocation.
+                        if last_seen_ns[(*source).min(SOURCES - 1)] == 0 {
+                            eprintln!("hitch-servo: command source {source} never sent a heartbeat: stopping");
+                        } else {
+                            eprintln!("hitch-servo: command source {source} silent for {} ms: stopping", src_age / 1_000_000);
+                        }
                         mode = Mode::Stopping { why: ExecReason::HeartbeatTimeout };
                         phase = ExecPhase::Stopping;
                         Command::stop(st.gripper_closed(), 10.0)
