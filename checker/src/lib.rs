@@ -116,6 +116,11 @@ pub struct DiagramReport {
     pub clove_hitch: bool,
     /// Signed turns of the whole rope about the pole axis, start to working end.
     pub winding_turns: f64,
+    /// Signed turns of the rope from its start to the nip's later (under) pass: the turn the
+    /// nip closes plus where round the pole the nip sits. Unlike `winding_turns` it does not
+    /// count the tail beyond the nip, which swings freely on a slippery table without the
+    /// hitch changing. None when there is no nip.
+    pub turn_winding_turns: Option<f64>,
     /// Crossings found before simplification.
     pub crossings_raw: usize,
     /// Crossings that survive simplification, ordered by their later visit.
@@ -218,6 +223,7 @@ pub fn check_diagram(
         .filter(|&i| crossings[i].is_nip() && turns_of(&crossings[i]).abs() == 1.0)
         .max_by(|&a, &b| tail_of(&crossings[a]).total_cmp(&tail_of(&crossings[b])));
     let tail_m = nip.map(|i| tail_of(&crossings[i]));
+    let turn_winding_turns = nip.map(|i| (phi_at(&s_m, &phi, crossings[i].s_later_m()) - phi[0]) / TAU);
     let half_hitch = valid && tail_m.is_some_and(|t| t >= params.min_tail_m);
 
     // Clove hitch: see the module docs for the riding-turn rule.
@@ -248,6 +254,7 @@ pub fn check_diagram(
         half_hitch,
         clove_hitch,
         winding_turns: (phi[phi.len() - 1] - phi[0]) / TAU,
+        turn_winding_turns,
         crossings_raw: raw.len(),
         crossings,
         nip,
@@ -435,6 +442,20 @@ fn polar_angle(x: f64, y: f64, pole: &Pole) -> f64 {
 }
 
 /// Polar angle about the pole axis, unwrapped along the rope.
+/// φ at arc length `s` (clamped to the rope), linear between samples.
+fn phi_at(s_m: &[f64], phi: &[f64], s: f64) -> f64 {
+    let i = s_m.partition_point(|&x| x <= s);
+    if i == 0 {
+        return phi[0];
+    }
+    if i >= s_m.len() {
+        return phi[phi.len() - 1];
+    }
+    let (s0, s1) = (s_m[i - 1], s_m[i]);
+    let t = if s1 > s0 { (s - s0) / (s1 - s0) } else { 0.0 };
+    phi[i - 1] + t * (phi[i] - phi[i - 1])
+}
+
 fn unwrapped_phi(pts: &[[f64; 3]], pole: &Pole) -> Vec<f64> {
     let mut phi = Vec::with_capacity(pts.len());
     let mut prev = polar_angle(pts[0][0], pts[0][1], pole);

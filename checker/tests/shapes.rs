@@ -381,9 +381,35 @@ fn half_hitch_positive() {
             assert!((tail - 0.05).abs() < 0.005, "tail {tail}");
             let turns = r.winding_turns * sense(&pl);
             assert!(turns > 1.0 && turns < 2.0, "winding {}", r.winding_turns);
+            // The turn up to the nip: more than the closed turn, no more than the whole rope.
+            let turn = r.turn_winding_turns.expect("a nip has a turn winding") * sense(&pl);
+            assert!(turn > 0.99 && turn <= turns + 1e-9, "turn {turn}, whole {turns}");
             // Mirroring flips the crossing sign too.
             let sign_ccw = if pl.mirror { -c.sign } else { c.sign };
             assert_eq!(sign_ccw, 1, "{c:?}");
+        }
+    }
+}
+
+/// A longer tail winds the whole rope further round the pole but not the turn up to the nip
+/// (what the pull test judges, so that a tail swinging on a slippery table is not a slip).
+#[test]
+fn the_turn_winding_ignores_the_tail() {
+    let params = CheckParams::default();
+    for g in GEOMS {
+        for pl in placements() {
+            let short = check(&wrap(g, NIP, 0.05, STEP_M), g, &pl, &params);
+            // One radian more of tail round the pole (the tail follows the pole at r + 1.5 d).
+            let long = check(&wrap(g, NIP, 0.05 + g.radius_m + 1.5 * g.d_m, STEP_M), g, &pl, &params);
+            assert!(short.half_hitch && long.half_hitch, "{g:?} {pl:?}");
+            assert!(
+                (long.winding_turns - short.winding_turns).abs() > 0.02,
+                "the whole-rope winding counts the tail: {} vs {}",
+                long.winding_turns,
+                short.winding_turns
+            );
+            let (a, b) = (short.turn_winding_turns.unwrap_or(f64::NAN), long.turn_winding_turns.unwrap_or(f64::NAN));
+            assert!((a - b).abs() < 0.01, "{g:?} {pl:?}: turn winding {a} vs {b}");
         }
     }
 }

@@ -265,13 +265,15 @@ pub struct Expert {
     /// The target of the action in flight and the arc length it picked (progress check).
     target: Option<(f64, f64)>,
     picked_arc_m: f64,
+    /// The lay's target was cut back to what the anchored rope reaches.
+    lay_clipped: bool,
     pub actions: u32,
     pub retries: u32,
 }
 
 impl Expert {
     pub fn new(p: ExpertParams, seed: u64) -> Expert {
-        Expert { p, frame: None, phase: Some(Phase::Lay), attempt: 0, rng: SplitMix64::new(seed ^ 0x6578_7065_7274), target: None, picked_arc_m: 0.0, actions: 0, retries: 0 }
+        Expert { p, frame: None, phase: Some(Phase::Lay), attempt: 0, rng: SplitMix64::new(seed ^ 0x6578_7065_7274), target: None, picked_arc_m: 0.0, lay_clipped: false, actions: 0, retries: 0 }
     }
 
     /// The wrap sense (+1 counter-clockwise seen from above), once the first action chose it.
@@ -381,6 +383,7 @@ impl Expert {
                 // pulled out by the anchor (a snapped pick can be 4 cm shorter).
                 let exit_arc = polar.iter().position(|&(rho, _)| rho > f.radius_m).map(|i| line.cum[i]).unwrap_or(0.0);
                 let reach = f.radius_m + 0.95 * (arc - exit_arc).max(0.0);
+                self.lay_clipped = reach < self.p.lay_rho_m;
                 (phase, arc, (self.p.lay_rho_m.min(reach) + jr, ja))
             }
             Phase::Route(_) => {
@@ -475,7 +478,15 @@ impl Expert {
                 let t = self.target.unwrap_or((self.p.lay_rho_m, 0.0));
                 let want = f.xy(t.0, t.1);
                 let d = (p[0] - want[0]).hypot(p[1] - want[1]);
-                (d < 0.03, format!("standing point {:.1} cm from its place", d * 100.0))
+                // A target cut back to what the anchored rope reaches may still be out of
+                // reach by a few cm (the rope is not straight from the hole): what the route
+                // needs is the standing part laid out along α = 0, so a point on that ray,
+                // short of its place by less than 6 cm, counts.
+                let (rho, a) = f.polar([p[0], p[1]]);
+                let lateral_m = rho * wrap_pi(a - t.1).sin().abs();
+                let short_m = t.0 - rho;
+                let on_ray = self.lay_clipped && lateral_m < 0.03 && (-0.03..0.06).contains(&short_m);
+                (d < 0.03 || on_ray, format!("standing point {:.1} cm from its place ({:.1} cm off the ray, {:.1} cm short)", d * 100.0, lateral_m * 100.0, short_m * 100.0))
             }
             Phase::Route(j) => {
                 let want = self.target.map(|t| t.1).unwrap_or(0.0);

@@ -474,6 +474,18 @@ pub enum RopeMaterial {
     Polypropylene,
 }
 
+/// Contact between rope segments (rope–table and rope–pole contacts are the same either way).
+#[derive(Debug, Clone, Copy, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "kebab-case")]
+pub enum RopeContact {
+    /// MuJoCo's default softness (solref 0.02, solimp 0.9 0.95): what the expert and the
+    /// scripted tie are calibrated on; a hard pull can squeeze strands through each other.
+    Soft,
+    /// Stiff (solref 0.005, solimp 0.99 0.999): strands do not pass through each other under
+    /// load; needs `solver_iterations` ≥ 100 (15 and 40 diverged under a pull, docs/sim.md).
+    Stiff,
+}
+
 #[derive(Debug, Clone, Copy, Deserialize, PartialEq, Eq)]
 #[serde(rename_all = "kebab-case")]
 pub enum InitialStratum {
@@ -516,6 +528,11 @@ pub struct SimConfig {
     pub rope_length_m: f64,
     pub rope_segments: usize,
     pub rope_material: RopeMaterial,
+    pub rope_contact: RopeContact,
+    /// CG iterations per physics step.
+    pub solver_iterations: usize,
+    /// Rope friction instead of the material's (rope–pole gets at least 0.9).
+    pub rope_friction: Option<f64>,
     pub initial_state: InitialStratum,
     /// Pole centre on the table (base frame), radius and height.
     pub pole_xy_m: [f64; 2],
@@ -551,6 +568,9 @@ impl Default for SimConfig {
             rope_length_m: 1.0,
             rope_segments: 44,
             rope_material: RopeMaterial::Nylon,
+            rope_contact: RopeContact::Soft,
+            solver_iterations: 15,
+            rope_friction: None,
             initial_state: InitialStratum::Uncrossed,
             pole_xy_m: [0.75, 0.25],
             pole_radius_m: 0.04,
@@ -737,6 +757,16 @@ impl Config {
         pos("sim.rope_diameter_m", sim.rope_diameter_m, 0.004, 0.03)?;
         pos("sim.rope_length_m", sim.rope_length_m, 0.2, 3.0)?;
         in_range("sim.rope_segments", sim.rope_segments as u64, 10, 200)?;
+        in_range("sim.solver_iterations", sim.solver_iterations as u64, 5, 1000)?;
+        if sim.rope_contact == RopeContact::Stiff && sim.solver_iterations < 100 {
+            return err(
+                "sim.solver_iterations",
+                format!("{} with rope_contact = \"stiff\": the solver diverges under load below 100", sim.solver_iterations),
+            );
+        }
+        if let Some(mu) = sim.rope_friction {
+            pos("sim.rope_friction", mu, 0.05, 2.0)?;
+        }
         pos("sim.pole_radius_m", sim.pole_radius_m, 0.005, 0.1)?;
         pos("sim.pole_height_m", sim.pole_height_m, 0.05, 1.0)?;
         pos("sim.hole_height_m", sim.hole_height_m, sim.rope_diameter_m, sim.pole_height_m)?;

@@ -39,12 +39,18 @@ fn main() {
         phys.iterations = n;
     }
     phys.rope_friction = std::env::var("ROPE_MU").ok().and_then(|v| v.parse().ok());
+    // SNUG=1: the snug tie exactly as `sim/tests/hitch.rs` runs it (world, plan and pull test).
+    let snug = std::env::var_os("SNUG").is_some();
+    if snug {
+        cfg = hitch_sim::world::snug_config(cfg);
+        phys = hitch_sim::world::PhysicsOptions::from_config(&cfg);
+    }
     let mut w = World::new_with(&cfg, seed, 1.0, &phys).expect("world");
     if std::env::var_os("SHOWSOL").is_some() {
         let m = w.model();
         eprintln!("geom solref {:?}\n solimp {:?}\n friction {:?}", &m.geom_solref()[..6], &m.geom_solimp()[..15], &m.geom_friction()[..9]);
     }
-    let mut plan = HalfHitchPlan::default();
+    let mut plan = if snug { HalfHitchPlan::snug() } else { HalfHitchPlan::default() };
     if let Some(d) = std::env::var("FIRST").ok() {
         let v: Vec<f64> = d.split(',').map(|x| x.parse().unwrap()).collect();
         plan.standing_m = v[0];
@@ -70,7 +76,9 @@ fn main() {
     if let Some(d) = std::env::var("HUG").ok().and_then(|v| v.parse().ok()) {
         plan.hug_clearance_m = d;
     }
-    plan.pull_through_tangent = std::env::var_os("TANGENT").is_some();
+    if std::env::var_os("TANGENT").is_some() {
+        plan.pull_through_tangent = true;
+    }
     if let Some(d) = std::env::var("THROUGH_MAX").ok().and_then(|v| v.parse().ok()) {
         plan.pull_through_max_m = d;
     }
@@ -150,7 +158,7 @@ fn main() {
     println!("{report:?}");
     if std::env::var_os("NOPULL").is_none() {
         let env = |k: &str, d: f64| std::env::var(k).ok().and_then(|v| v.parse().ok()).unwrap_or(d);
-        let def = hitch_sim::hitch_test::PullTest::default();
+        let def = if snug { hitch_sim::hitch_test::PullTest::snug() } else { hitch_sim::hitch_test::PullTest::default() };
         let p = hitch_sim::hitch_test::PullTest {
             load: match std::env::var("PULL_ALPHA_DEG").ok().and_then(|v| v.parse::<f64>().ok()) {
                 Some(a) => hitch_sim::hitch_test::Load::Turn { alpha_rad: a.to_radians() },
@@ -166,13 +174,25 @@ fn main() {
             },
             distance_m: env("PULL_DIST", def.distance_m),
             standing_radial: std::env::var_os("PULL_RADIAL").is_some(),
-            max_tail_slip_m: std::env::var("TAIL_SLIP").ok().and_then(|v| v.parse().ok()),
+            max_tail_slip_m: std::env::var("TAIL_SLIP").ok().and_then(|v| v.parse().ok()).or(def.max_tail_slip_m),
+            winding_to_nip: def.winding_to_nip || std::env::var_os("TURN_WINDING").is_some(),
+            // PULL_FORCE=N: stop the hand at this grasp force (negative: no limit).
+            max_force_n: match std::env::var("PULL_FORCE").ok().and_then(|v| v.parse::<f64>().ok()) {
+                Some(f) if f < 0.0 => None,
+                Some(f) => Some(f),
+                None => def.max_force_n,
+            },
             ..def
         };
         let t1 = std::time::Instant::now();
         let f = plan.frame_with_sense(&w, out.sense);
         let r = hitch_sim::hitch_test::pull_test(&mut w, &mut ex, &f, &p).expect("pull");
         eprintln!("pull test {:.1} s wall", t1.elapsed().as_secs_f64());
-        println!("PULL holds {} {:?} seg {:?} pulled {:.3} slipped {} lag {:.4} end_move {:.4} w {:.2}/{:.2}/{:.2} hh {}/{} minseg {:.4} tail {:?}", r.holds, r.reasons, r.grasped_segment, r.pulled_m, r.slipped, r.max_lag_m, r.end_move_m, r.winding_before, r.winding_loaded, r.winding_after, r.half_hitch_loaded, r.half_hitch_after, r.min_segment_distance_m, r.tail_m);
+        if std::env::var_os("TRACE").is_some() {
+            for t in &r.trace {
+                println!("trace {:.4} m lag {:.5} m force {:.3} N", t[0], t[1], t[2]);
+            }
+        }
+        println!("PULL holds {} {:?} seg {:?} pulled {:.3} slipped {} lag {:.4} force {:.2} N end_move {:.4} w {:.2}/{:.2}/{:.2} hh {}/{} minseg {:.4} tail {:?} turn w {:?}", r.holds, r.reasons, r.grasped_segment, r.pulled_m, r.slipped, r.max_lag_m, r.max_force_n, r.end_move_m, r.winding_before, r.winding_loaded, r.winding_after, r.half_hitch_loaded, r.half_hitch_after, r.min_segment_distance_m, r.tail_m, r.turn_winding);
     }
 }

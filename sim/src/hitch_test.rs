@@ -2,17 +2,19 @@
 //! diagram test on the ground-truth centreline, and a pull test.
 //!
 //! **Pull test** (`../shared/docs/hitch.md`). The rope's root is anchored in the hole, so the
-//! load goes in where the standing part enters the turn ([`Load::StandingPart`], the default):
-//! the rope is grasped a few cm before it first touches the pole and pulled away from the turn
-//! along it at `speed_m_s` for `distance_m` — the grasp's force limit (the weld slips at 12 mm
-//! lag) bounds the force — held `hold_s`, released, and the rope settles. Rope–table friction
-//! is lowered for the test (`table_friction`, restored after) so the table cannot hold the knot.
-//! The turn either tightens onto the pole with the end held in the nip (holds), or slides round
-//! and drags the end out (does not hold). [`Load::Turn`] pulls the turn radially instead. It
-//! passes when, under load and after release, the diagram is still a half hitch, the winding
-//! changed less than `max_winding_change` turns, the working end moved at most
-//! `max_end_move_m` relative to the pole, and the rope went taut (the grasp lagged its handle
-//! by `min_taut_lag_m` or slipped) rather than sliding freely.
+//! load goes in where the standing part enters the turn ([`Load::StandingPart`], the default)
+//! or on the turn itself ([`Load::Turn`], pulled radially): the rope is grasped and pulled at
+//! `speed_m_s` for `distance_m` or until the grasp's force reaches `max_force_n` (hitch.md's
+//! "about 10 cm … or up to ~5 N"; without a limit the weld's own ~600 N slip bounds it), held
+//! `hold_s`, released, and the rope settles. Rope–table friction is lowered for the test
+//! (`table_friction`, restored after) so the table cannot hold the knot. The turn either
+//! tightens onto the pole with the end held in the nip (holds), or slides round and drags the
+//! end out (does not hold). It passes when, under load and after release, the diagram is still
+//! a half hitch, the winding (whole rope, or the turn up to the nip) changed less than
+//! `max_winding_change` turns, the working end moved at most `max_end_move_m` relative to the
+//! pole (or at most `max_tail_slip_m` of rope came through the nip), and the rope went taut
+//! (the force reached `max_force_n`; without one, the grasp lagged its handle by
+//! `min_taut_lag_m` or slipped) rather than sliding freely.
 
 use crate::scripted::{down, polar_centreline, Executor, PoleFrame};
 use crate::world::{GraspState, World, WorldError};
@@ -56,6 +58,15 @@ pub struct PullTest {
     /// minus its least value under load or after) instead of by the end's displacement
     /// (`max_end_move_m`, the wrong gauge for a long tail that swings), m.
     pub max_tail_slip_m: Option<f64>,
+    /// Judge the winding change on the turn up to the nip (the checker's
+    /// `turn_winding_turns`) instead of the whole rope: with the table made slippery the tail
+    /// beyond the nip swings round the pole without the hitch changing.
+    pub winding_to_nip: bool,
+    /// Load limit (`../shared/docs/hitch.md`: "about 10 cm … or up to ~5 N"): the hand stops
+    /// where the grasp's force first reaches this and holds there; taut then means the force
+    /// reached it (instead of the lag gauge). None pulls the full distance whatever the force
+    /// (the grasp slips at its ~600 N limit).
+    pub max_force_n: Option<f64>,
 }
 
 impl Default for PullTest {
@@ -72,16 +83,27 @@ impl Default for PullTest {
             min_taut_lag_m: 0.003,
             standing_radial: false,
             max_tail_slip_m: None,
+            winding_to_nip: false,
+            max_force_n: None,
         }
     }
 }
 
 impl PullTest {
-    /// The pull test for the snug tie (docs/sim.md, "Fourth round"): the turn grasped half a
-    /// turn round and pulled radially 6 cm ([`Load::Turn`]; with a snug turn the standing-part
-    /// grasp lands on the hole leg), slip judged by the rope drawn through the nip (≤ 2 cm).
+    /// The pull test for the snug tie (docs/sim.md, "Pull test"): the turn grasped half a turn
+    /// round and pulled radially ([`Load::Turn`]; with a snug turn the standing-part grasp lands
+    /// on the hole leg) up to 10 cm or 5 N as `../shared/docs/hitch.md` asks, held 2 s; taut =
+    /// the load reached 5 N; slip judged by the rope drawn through the nip (≤ 2 cm) and the
+    /// winding by the turn up to the nip.
     pub fn snug() -> Self {
-        PullTest { load: Load::Turn { alpha_rad: std::f64::consts::PI }, max_tail_slip_m: Some(0.02), ..PullTest::default() }
+        PullTest {
+            load: Load::Turn { alpha_rad: std::f64::consts::PI },
+            distance_m: 0.10,
+            max_tail_slip_m: Some(0.02),
+            winding_to_nip: true,
+            max_force_n: Some(5.0),
+            ..PullTest::default()
+        }
     }
 }
 
@@ -95,11 +117,17 @@ pub struct PullReport {
     pub pulled_m: f64,
     pub slipped: bool,
     pub max_lag_m: f64,
+    /// Largest force the grasp's weld transmitted during the pull and the hold, N.
+    pub max_force_n: f64,
+    /// Every 25 steps of the pull: hand travel (m), grasp lag (m), grasp force (N).
+    pub trace: Vec<[f64; 3]>,
     /// Largest working-end displacement relative to the pole (under load or after), m.
     pub end_move_m: f64,
     pub winding_before: f64,
     pub winding_loaded: f64,
     pub winding_after: f64,
+    /// The checker's turn winding (start to the nip) before, under load and after (None: no nip).
+    pub turn_winding: [Option<f64>; 3],
     pub half_hitch_loaded: bool,
     pub half_hitch_after: bool,
     /// The checker's tail (nip to end) before, under load and after, m: how much rope came
@@ -171,6 +199,8 @@ pub fn pull_test(w: &mut World, ex: &mut Executor, f: &PoleFrame, p: &PullTest) 
     };
     let slips0 = w.slips;
     let mut max_lag = 0.0f64;
+    let mut max_force_n = 0.0f64;
+    let mut trace = Vec::new();
     let mut end_move = 0.0f64;
     let mut pulled = 0.0;
     ex.params.speed_m_s = p.speed_m_s;
@@ -179,20 +209,31 @@ pub fn pull_test(w: &mut World, ex: &mut Executor, f: &PoleFrame, p: &PullTest) 
         let e = end_xy(w);
         *end_move = end_move.max((e[0] - end0[0]).hypot(e[1] - end0[1]));
     };
+    let mut force_reached = false;
     for i in 1..=steps {
+        if force_reached {
+            // Hold where the load limit was reached (the hold below follows).
+            break;
+        }
         let s = p.distance_m * i as f64 / steps as f64;
         let goal = down(g.x + ux * s, g.y + uy * s, g.z, yaw);
         ex.tcp = goal;
         ex.step(w, true)?;
         max_lag = max_lag.max(w.grasp_lag_m);
+        max_force_n = max_force_n.max(w.grasp_force_n());
         track(w, &mut end_move);
+        if i % 25 == 0 {
+            trace.push([s, w.grasp_lag_m, w.grasp_force_n()]);
+        }
         if w.slips == slips0 {
             pulled = s;
         }
+        force_reached = p.max_force_n.is_some_and(|lim| w.grasp_force_n() >= lim);
     }
     for _ in 0..(p.hold_s / crate::world::TIMESTEP_S).round() as usize {
         ex.step(w, true)?;
         max_lag = max_lag.max(w.grasp_lag_m);
+        max_force_n = max_force_n.max(w.grasp_force_n());
         track(w, &mut end_move);
     }
     let loaded = diagram(w);
@@ -219,9 +260,19 @@ pub fn pull_test(w: &mut World, ex: &mut Executor, f: &PoleFrame, p: &PullTest) 
     if !after.half_hitch {
         reasons.push("no half hitch after the pull".into());
     }
-    let dw = (loaded.winding_turns - before.winding_turns).abs().max((after.winding_turns - before.winding_turns).abs());
-    if dw >= p.max_winding_change {
-        reasons.push(format!("winding changed {dw:.2} turns"));
+    let turn_winding = [before.turn_winding_turns, loaded.turn_winding_turns, after.turn_winding_turns];
+    let dw = if p.winding_to_nip {
+        // Without a nip under load or after the test has failed already (no half hitch).
+        match turn_winding {
+            [Some(b), Some(l), Some(a)] => Some((l - b).abs().max((a - b).abs())),
+            _ => None,
+        }
+    } else {
+        Some((loaded.winding_turns - before.winding_turns).abs().max((after.winding_turns - before.winding_turns).abs()))
+    };
+    if let Some(dw) = dw.filter(|&dw| dw >= p.max_winding_change) {
+        let what = if p.winding_to_nip { "the turn's winding (to the nip)" } else { "winding" };
+        reasons.push(format!("{what} changed {dw:.2} turns"));
     }
     let tail_slip = match (before.tail_m, loaded.tail_m, after.tail_m) {
         (Some(b), Some(l), Some(a)) => Some(b - l.min(a)),
@@ -239,8 +290,15 @@ pub fn pull_test(w: &mut World, ex: &mut Executor, f: &PoleFrame, p: &PullTest) 
             None => reasons.push("no tail to measure".into()),
         },
     }
-    if !(slipped || max_lag >= p.min_taut_lag_m) {
-        reasons.push(format!("the rope slid instead of going taut (grasp lag ≤ {max_lag:.4} m)"));
+    match p.max_force_n {
+        Some(lim) if max_force_n < lim => {
+            reasons.push(format!("the rope slid instead of going taut (force ≤ {max_force_n:.2} N < {lim} N)"));
+        }
+        Some(_) => {}
+        None if !(slipped || max_lag >= p.min_taut_lag_m) => {
+            reasons.push(format!("the rope slid instead of going taut (grasp lag ≤ {max_lag:.4} m)"));
+        }
+        None => {}
     }
     if min_seg <= 0.8 * d {
         reasons.push(format!("interpenetration: segments {min_seg:.4} m apart"));
@@ -252,10 +310,13 @@ pub fn pull_test(w: &mut World, ex: &mut Executor, f: &PoleFrame, p: &PullTest) 
         pulled_m: pulled,
         slipped,
         max_lag_m: max_lag,
+        max_force_n,
+        trace,
         end_move_m: end_move,
         winding_before: before.winding_turns,
         winding_loaded: loaded.winding_turns,
         winding_after: after.winding_turns,
+        turn_winding,
         half_hitch_loaded: loaded.half_hitch,
         half_hitch_after: after.half_hitch,
         tail_m: [before.tail_m, loaded.tail_m, after.tail_m],

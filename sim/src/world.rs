@@ -160,7 +160,30 @@ impl Default for PhysicsOptions {
     }
 }
 
+/// The snug scenario (docs/sim.md, "Fourth round"; the tie that holds under the pull test,
+/// `HalfHitchPlan::snug`): `base` with a 0.5 m rope, the hole at 18 mm, stiff rope–rope contact,
+/// 100 CG iterations and rope friction 1.0 (nylon on nylon 0.8–1.0). All of it is `[sim]` config.
+pub fn snug_config(base: SimConfig) -> SimConfig {
+    SimConfig {
+        rope_length_m: 0.5,
+        hole_height_m: 0.018,
+        rope_contact: rt_config::RopeContact::Stiff,
+        solver_iterations: 100,
+        rope_friction: Some(1.0),
+        ..base
+    }
+}
+
 impl PhysicsOptions {
+    /// What `[sim]` asks for (`rope_contact`, `solver_iterations`, `rope_friction`).
+    pub fn from_config(cfg: &SimConfig) -> Self {
+        PhysicsOptions {
+            stiff_rope_rope: cfg.rope_contact == rt_config::RopeContact::Stiff,
+            iterations: cfg.solver_iterations,
+            rope_friction: cfg.rope_friction,
+        }
+    }
+
     /// [`PhysicsOptions::stiff_rope_rope`] with the rope's friction at 1.0 (nylon on nylon
     /// 0.8–1.0): the physics of the snug tie (`HalfHitchPlan::snug`).
     pub fn snug() -> Self {
@@ -174,9 +197,10 @@ impl PhysicsOptions {
 }
 
 impl World {
-    /// Builds the scene for `cfg` and `seed`, and lets the rope settle for `settle_s`.
+    /// Builds the scene for `cfg` and `seed` (contact and solver as `cfg` says), and lets the
+    /// rope settle for `settle_s`.
     pub fn new(cfg: &SimConfig, seed: u64, settle_s: f64) -> Result<World, WorldError> {
-        World::new_with(cfg, seed, settle_s, &PhysicsOptions::default())
+        World::new_with(cfg, seed, settle_s, &PhysicsOptions::from_config(cfg))
     }
 
     /// [`World::new`] with non-default contact/solver options.
@@ -300,6 +324,39 @@ impl World {
             return Err(WorldError::Diverged { time_s: t_before, what: "state reset or not finite".into() });
         }
         Ok(())
+    }
+
+    /// Force the grasp's weld transmits after the last step (its translational rows), N; 0
+    /// when nothing is held.
+    pub fn grasp_force_n(&self) -> f64 {
+        let GraspState::Holding { segment } = self.grasp else { return 0.0 };
+        let eq = self.welds[segment] as i32;
+        let d = self.data.ffi();
+        let n = d.nefc.max(0) as usize;
+        if n == 0 || d.efc_type.is_null() || d.efc_id.is_null() || d.efc_force.is_null() {
+            return 0.0;
+        }
+        // SAFETY: after a step MuJoCo's efc arrays hold `nefc` valid entries each, and nothing
+        // mutates `data` while these shared borrows live.
+        let (ty, id, f) = unsafe {
+            (
+                std::slice::from_raw_parts(d.efc_type, n),
+                std::slice::from_raw_parts(d.efc_id, n),
+                std::slice::from_raw_parts(d.efc_force, n),
+            )
+        };
+        // A weld's rows: 3 translational, then 3 rotational.
+        let mut xyz = [0.0f64; 3];
+        let mut k = 0;
+        for i in 0..n {
+            if ty[i] == mujoco_rs::mujoco_c::mjtConstraint::mjCNSTR_EQUALITY as i32 && id[i] == eq {
+                if k < 3 {
+                    xyz[k] = f[i];
+                }
+                k += 1;
+            }
+        }
+        (xyz[0] * xyz[0] + xyz[1] * xyz[1] + xyz[2] * xyz[2]).sqrt()
     }
 
     fn set_handle(&mut self, pose: &Isometry3<f64>) {

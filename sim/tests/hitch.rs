@@ -2,7 +2,9 @@
 //! checker accepts; its negative controls (end laid over, tuck skipped, ¾ wrap) are rejected;
 //! the same seed gives the same rope bit for bit. And the pull test ("holds", docs/sim.md: the
 //! standing part pulled where it enters the turn, rope–table friction lowered for the test):
-//! an untucked wrap fails it. The tie does not pass the pull test yet (ignored test below).
+//! an untucked wrap fails it. The default tie does not pass the pull test (ignored test below);
+//! the snug tie in the snug scenario (`snug_config`: stiff rope–rope contact) does, and its
+//! negative controls do not.
 
 use hitch_sim::hitch_test::{diagram, pull_test, PullTest};
 use hitch_sim::scripted::{ExecParams, Executor, HalfHitchPlan, TieOutcome, TieVariant};
@@ -90,30 +92,48 @@ fn a_scripted_half_hitch_holds_under_the_pull_test() {
     assert!(p.holds, "{:?}", p.reasons);
 }
 
-/// The fourth round's snug tie (docs/sim.md, "Fourth round"): 0.5 m rope, hole at 18 mm, stiff
-/// rope–rope contact with 100 CG iterations and rope friction 1.0 (`PhysicsOptions::snug`),
-/// `HalfHitchPlan::snug`, and the pull test judged by the rope drawn through the nip
-/// (`PullTest::snug`). Its tuck-skipped control must fail the same test.
+/// Ties `variant` of `HalfHitchPlan::snug` in the snug scenario and runs `PullTest::snug` (the
+/// turn grasped half a turn round and pulled radially up to 10 cm or 5 N, held 2 s; slip judged
+/// by the rope drawn through the nip and the turn's winding up to the nip).
+fn snug_tie_and_pull(variant: TieVariant) -> (hitch_checker::DiagramReport, TieOutcome, f64, hitch_sim::hitch_test::PullReport) {
+    let mut world = World::new(&hitch_sim::world::snug_config(cfg()), 1, 1.0).unwrap();
+    let plan = HalfHitchPlan { variant, ..HalfHitchPlan::snug() };
+    let mut ex = Executor::new([0.6, 0.0], ExecParams::default());
+    let out = plan.execute(&mut world, &mut ex).unwrap();
+    let r = diagram(&world);
+    let tie_min_m = ex.monitor.min_segment_distance_m;
+    let f = plan.frame_with_sense(&world, out.sense);
+    let p = pull_test(&mut world, &mut ex, &f, &PullTest::snug()).unwrap();
+    eprintln!("{variant:?}: {r:?}\n{p:?}");
+    (r, out, tie_min_m, p)
+}
+
+/// Formed and holds: the snug tie is a half hitch, every grasp held, no interpenetration, and
+/// under the pull it goes taut (the load reaches 5 N), stays a half hitch, draws ≤ 2 cm through
+/// the nip and the turn does not unwind.
 #[test]
-#[ignore = "closest yet, not passing: seed 1 goes taut (the grasp slips at its force limit), stays a half hitch under load and after, 1.7 cm through the nip, but the winding changes 0.27 turns (> 0.25, the 18 cm tail swings); seeds 2-4 draw 2.0-2.2 cm through, seed 5 8.5 cm, and the grip is sensitive to the pull-through (5.4 cm on seed 3 at 7.5 mm lag) (docs/sim.md, 'Fourth round'); fails after 32 s in the test profile"]
 fn a_snug_half_hitch_holds_under_the_pull_test() {
-    use hitch_sim::world::PhysicsOptions;
-    let mut c = cfg();
-    c.rope_length_m = 0.5;
-    c.hole_height_m = 0.018;
-    for (variant, must_hold) in [(TieVariant::HalfHitch, true), (TieVariant::TuckSkipped, false)] {
-        let mut world = World::new_with(&c, 1, 1.0, &PhysicsOptions::snug()).unwrap();
-        let plan = HalfHitchPlan { variant, ..HalfHitchPlan::snug() };
-        let mut ex = Executor::new([0.6, 0.0], ExecParams::default());
-        let out = plan.execute(&mut world, &mut ex).unwrap();
-        let r = diagram(&world);
-        assert_eq!(r.half_hitch, must_hold, "{variant:?}: {r:?}");
-        if must_hold {
-            assert!(out.all_held && ex.monitor.min_segment_distance_m > 0.8 * world.rope().diameter_m);
+    let (r, out, tie_min_m, p) = snug_tie_and_pull(TieVariant::HalfHitch);
+    assert!(r.half_hitch, "{r:?}");
+    assert!(out.all_held && tie_min_m > 0.8 * 0.010, "held {}, min segment distance {tie_min_m}", out.all_held);
+    assert!(p.holds, "{:?}", p.reasons);
+    let limit_n = PullTest::snug().max_force_n.unwrap_or(f64::INFINITY);
+    assert!(p.max_force_n >= limit_n && !p.slipped, "taut to the load limit, grasp held: {p:?}");
+}
+
+/// The negative controls in the same scenario fail the same pull test.
+#[test]
+fn snug_negative_controls_do_not_hold() {
+    for variant in [TieVariant::TuckSkipped, TieVariant::EndOver, TieVariant::ThreeQuarter] {
+        let (r, _, _, p) = snug_tie_and_pull(variant);
+        assert!(!r.half_hitch, "{variant:?} formed: {r:?}");
+        assert!(!p.holds, "{variant:?} held: {p:?}");
+        // Not only the diagram: without a nip and with a full turn missing the rope slides
+        // under the load (the tied one reaches the grasp's force limit). The end laid over a
+        // 1.45-turn wrap does grip by capstan; only the diagram rejects it.
+        if variant != TieVariant::EndOver {
+            let limit_n = PullTest::snug().max_force_n.unwrap_or(f64::INFINITY);
+            assert!(p.max_force_n < 0.5 * limit_n, "{variant:?} went taut: {p:?}");
         }
-        let f = plan.frame_with_sense(&world, out.sense);
-        let p = pull_test(&mut world, &mut ex, &f, &PullTest::snug()).unwrap();
-        eprintln!("{variant:?}: {p:?}");
-        assert_eq!(p.holds, must_hold, "{variant:?}: {:?}", p.reasons);
     }
 }

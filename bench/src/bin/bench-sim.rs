@@ -29,6 +29,10 @@ struct Args {
     seed: u64,
     #[arg(long, default_value = ".native/mujoco_plugin")]
     plugins: std::path::PathBuf,
+    /// The snug scenario (`hitch_sim::world::snug_config`: 0.5 m rope, stiff rope–rope contact,
+    /// 100 CG iterations), the one whose half hitch holds under the pull test.
+    #[arg(long)]
+    snug: bool,
 }
 
 fn row(name: &str, h: &Histogram<u64>, extra: &str) {
@@ -39,12 +43,18 @@ fn row(name: &str, h: &Histogram<u64>, extra: &str) {
 fn main() -> anyhow::Result<()> {
     let a = Args::parse();
     let mut cfg = SimConfig { mujoco_plugin_dir: a.plugins.clone(), ..SimConfig::default() };
+    if a.snug {
+        cfg = hitch_sim::world::snug_config(cfg);
+    }
     if let Some(n) = a.segments {
         cfg.rope_segments = n;
     }
     // One core: the render thread count is 1 and this process is pinned when the OS allows.
     let _ = rt_config::rt::apply(&rt_config::RtConfig { priority: 0, cpus: vec![0], lock_memory: false });
-    println!("bench-sim: {} segments, seed {}, {} steps per scenario, one core", cfg.rope_segments, a.seed, a.steps);
+    println!(
+        "bench-sim: {} m rope, {} segments, {:?} rope–rope contact, {} CG iterations, seed {}, {} steps per scenario, one core",
+        cfg.rope_length_m, cfg.rope_segments, cfg.rope_contact, cfg.solver_iterations, a.seed, a.steps
+    );
     println!("{:<28} {:>6} {:>10} {:>10} {:>10} {:>10}", "stage", "n", "p50", "p99", "p99.9", "max");
     let mut w = World::new(&cfg, a.seed, 1.0)?;
     let park = Isometry3::translation(0.0, 0.0, 1.5);
@@ -73,7 +83,8 @@ fn main() -> anyhow::Result<()> {
         w.step(&tcp, true)?;
         drag.record(monotonic_ns() - t0)?;
     }
-    row("physics step, dragging", &drag, &format!("{:.2}× real time (mean), slips {}", rt(&drag), w.slips));
+    let note = if w.slips > 0 { " — the grasp slipped: not a loaded drag, do not quote" } else { "" };
+    row("physics step, dragging", &drag, &format!("{:.2}× real time (mean), slips {}{note}", rt(&drag), w.slips));
     for _ in 0..200 {
         w.step(&tcp, false)?;
     }
