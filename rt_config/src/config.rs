@@ -914,6 +914,18 @@ rate_hz = 500
     }
 
     #[test]
+    fn stiff_rope_contact_needs_enough_solver_iterations() {
+        let sim = |extra: &str| format!("{GOOD}\n[sim]\nmujoco_plugin_dir = \"x\"\n{extra}\n");
+        let ok = parse(&sim("rope_contact = \"stiff\"\nsolver_iterations = 100\nrope_friction = 1.0")).unwrap();
+        assert_eq!((ok.sim.rope_contact, ok.sim.solver_iterations, ok.sim.rope_friction), (RopeContact::Stiff, 100, Some(1.0)));
+        assert_eq!(parse(&sim("")).unwrap().sim.rope_contact, RopeContact::Soft);
+        assert_eq!(parse(&sim("rope_contact = \"stiff\"")).unwrap_err().key(), Some("sim.solver_iterations"));
+        assert_eq!(parse(&sim("solver_iterations = 2")).unwrap_err().key(), Some("sim.solver_iterations"));
+        assert_eq!(parse(&sim("rope_friction = -1.0")).unwrap_err().key(), Some("sim.rope_friction"));
+        assert!(parse(&sim("rope_contact = \"glue\"")).is_err());
+    }
+
+    #[test]
     fn replay_source_needs_replay_table() {
         let bad = GOOD.replace("replay = { path = \"runs/recordings/synthetic\", rate_hz = 30.0 }", "");
         assert_eq!(parse(&bad).unwrap_err().key(), Some("capture.replay"));
