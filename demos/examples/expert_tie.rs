@@ -14,6 +14,36 @@ fn main() {
     if a.get(3).map(String::as_str) == Some("crossed") {
         cfg.initial_state = rt_config::InitialStratum::Crossed;
     }
+    // SNUGWORLD=1: the snug scenario (hitch_sim::world::snug_config). Expert geometry from env:
+    // WRAP_RHO, WRAP_FROM_DEG, WRAP_TO_DEG, TUCK=rho,deg,rho,deg,rho,deg, LAY=arc,rho, CHORD_DEG.
+    if std::env::var_os("SNUGWORLD").is_some() {
+        cfg = hitch_sim::world::snug_config(cfg);
+    }
+    let envf = |k: &str| std::env::var(k).ok().and_then(|v| v.parse::<f64>().ok());
+    let mut params = ExpertParams::default();
+    if let Some(v) = envf("WRAP_RHO") {
+        params.wrap_rho_m = v;
+    }
+    if let Some(v) = envf("WRAP_FROM_DEG") {
+        params.wrap_from_rad = v.to_radians();
+    }
+    if let Some(v) = envf("WRAP_TO_DEG") {
+        params.wrap_to_rad = v.to_radians();
+    }
+    if let Some(v) = envf("CHORD_DEG") {
+        params.max_chord_rad = v.to_radians();
+    }
+    if let Ok(t) = std::env::var("TUCK") {
+        let v: Vec<f64> = t.split(',').filter_map(|x| x.parse().ok()).collect();
+        for (i, c) in v.chunks(2).take(3).enumerate() {
+            params.tuck[i] = (c[0], c[1].to_radians());
+        }
+    }
+    if let Ok(t) = std::env::var("LAY") {
+        let v: Vec<f64> = t.split(',').filter_map(|x| x.parse().ok()).collect();
+        params.lay_arc_m = v[0];
+        params.lay_rho_m = v[1];
+    }
     let model = hitch_sim::robot_model();
     let obs = DownPose::from_iso(&model.fk(&cfg.q_initial_rad));
     let mut formed = 0;
@@ -21,7 +51,7 @@ fn main() {
         let t0 = std::time::Instant::now();
         let w = World::new(&cfg, seed, 1.0).expect("world");
         let mut cell = KinematicCell::new(w, obs);
-        let mut ex = Expert::new(ExpertParams::default(), seed);
+        let mut ex = Expert::new(params, seed);
         let mut stop = None;
         loop {
             let v = view(&cell.world);

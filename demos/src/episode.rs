@@ -8,7 +8,7 @@
 //! the pull test: holds. Format: `docs/demos-format.md`.
 
 use crate::cell::ActionOutcome;
-use crate::expert::{diagram, Expert, ExpertAction, ExpertParams, Phase};
+use crate::expert::{diagram, Expert, ExpertAction, ExpertParams};
 use crate::rtde_cell::{RtdeCell, RtdeCellError};
 use hitch_npy::npz::NpzWriter;
 use hitch_perception::RopeEstimator;
@@ -458,11 +458,7 @@ pub fn run_episode(cfg: &DemoConfig, episode: u32, seed: u64, stratum: InitialSt
 fn label_of(cfg: &DemoConfig, obs: &Observer, a: &ExpertAction) -> ActionLabel {
     let nearest = obs.nearest_keypoint(a.pick_m);
     ActionLabel {
-        phase: match a.phase {
-            Phase::Lay => "lay",
-            Phase::Route(_) => "route",
-            Phase::Dress => "dress",
-        },
+        phase: a.phase.name(),
         pick_index: nearest.map(|n| n.0),
         pick_keypoint_distance_m: nearest.map(|n| n.1),
         pick_flagged: nearest.is_none_or(|n| n.1 > cfg.pick_label_max_m),

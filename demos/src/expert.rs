@@ -36,6 +36,9 @@ pub enum Phase {
     Route(u16),
     /// Pull the end out radially to take up slack in the turn.
     Dress,
+    /// The last chord ended past the standing part without the nip (the end went over it):
+    /// draw the end back out to the wrap's radius before the standing part, then tuck again.
+    BackOut,
 }
 
 impl Phase {
@@ -44,6 +47,7 @@ impl Phase {
             Phase::Lay => "lay",
             Phase::Route(_) => "route",
             Phase::Dress => "dress",
+            Phase::BackOut => "back_out",
         }
     }
 }
@@ -100,6 +104,10 @@ pub struct ExpertParams {
     pub workspace_max_xy_m: [f64; 2],
     /// Retries per phase (each with a jittered target) before the episode gives up.
     pub retries: u32,
+    /// Back-outs (then a re-tuck) when the last chord ends without the nip.
+    pub back_outs: u32,
+    /// How far back round the pole (rad) a back-out draws the end, at `wrap_rho_m`.
+    pub back_out_rad: f64,
     pub jitter_rho_m: f64,
     pub jitter_alpha_rad: f64,
 }
@@ -125,6 +133,10 @@ impl Default for ExpertParams {
             workspace_min_xy_m: [0.22, -0.58],
             workspace_max_xy_m: [1.18, 0.58],
             retries: 2,
+            // Off: in today's soft rope–rope contact drawing the end back out drags it through
+            // the standing part (segments 0.4–1 mm apart; seeds 74, 84, 100: 0 clean ties).
+            back_outs: 0,
+            back_out_rad: 60f64.to_radians(),
             jitter_rho_m: 0.006,
             jitter_alpha_rad: 6f64.to_radians(),
         }
@@ -267,13 +279,15 @@ pub struct Expert {
     picked_arc_m: f64,
     /// The lay's target was cut back to what the anchored rope reaches.
     lay_clipped: bool,
+    /// Back-outs done (each followed by a re-tuck with jittered targets).
+    backed_out: u32,
     pub actions: u32,
     pub retries: u32,
 }
 
 impl Expert {
     pub fn new(p: ExpertParams, seed: u64) -> Expert {
-        Expert { p, frame: None, phase: Some(Phase::Lay), attempt: 0, rng: SplitMix64::new(seed ^ 0x6578_7065_7274), target: None, picked_arc_m: 0.0, lay_clipped: false, actions: 0, retries: 0 }
+        Expert { p, frame: None, phase: Some(Phase::Lay), attempt: 0, rng: SplitMix64::new(seed ^ 0x6578_7065_7274), target: None, picked_arc_m: 0.0, lay_clipped: false, backed_out: 0, actions: 0, retries: 0 }
     }
 
     /// The wrap sense (+1 counter-clockwise seen from above), once the first action chose it.
@@ -298,7 +312,7 @@ impl Expert {
     }
 
     fn jitter(&mut self) -> (f64, f64) {
-        if self.attempt == 0 {
+        if self.attempt == 0 && self.backed_out == 0 {
             return (0.0, 0.0);
         }
         let u = |r: &mut SplitMix64| r.uniform() * 2.0 - 1.0;
@@ -427,6 +441,17 @@ impl Expert {
                 let (rho, a) = polar.last().copied().unwrap_or((0.1, 0.0));
                 (phase, end_arc, (rho + self.p.dress_m + jr, a + ja))
             }
+            Phase::BackOut => {
+                let (pick, _) = line.at(end_arc);
+                let a_end = polar.last().map(|x| x.1).unwrap_or(0.0);
+                // Back round the pole by `back_out_rad`, or less when that chord would touch it.
+                let target = [1.0, 0.75, 0.5]
+                    .iter()
+                    .map(|k| (self.p.wrap_rho_m + jr, a_end - k * self.p.back_out_rad + ja))
+                    .find(|t| chord_distance(&f, [pick[0], pick[1]], f.xy(t.0, t.1)) >= min_d);
+                let Some(target) = target else { return Err(ExpertStop::NoClearChord(phase)) };
+                (phase, end_arc, target)
+            }
         };
         self.phase = Some(phase);
         let (pick, tangent) = line.at(pick_arc);
@@ -441,7 +466,7 @@ impl Expert {
         let phi_place = match phase {
             Phase::Lay => a_world,
             // Straight out as it lies: twisting the end in the nip drags strands into each other.
-            Phase::Dress => phi_pick,
+            Phase::Dress | Phase::BackOut => phi_pick,
             Phase::Route(_) => a_world + f.sense * FRAC_PI_2,
         };
         let theta = wrap_pi(phi_place - phi_pick).clamp(-FRAC_PI_2, FRAC_PI_2);
@@ -499,17 +524,31 @@ impl Expert {
                 }
             }
             Phase::Dress => half_hitch(),
+            // Back before the standing part (α = 2π), clear of where the tuck goes under it.
+            Phase::BackOut => {
+                let limit = TAU - 10f64.to_radians();
+                (a_end < limit, format!("end still at {:.0}° after backing out", a_end.to_degrees()))
+            }
         };
+        let last_chord_without_nip = matches!(phase, Phase::Route(j) if j as usize + 1 == route_len)
+            && a_end >= self.target.map(|t| t.1).unwrap_or(0.0) - 25f64.to_radians();
+        if !ok && last_chord_without_nip && self.backed_out < self.p.back_outs {
+            self.backed_out += 1;
+            self.retries += 1;
+            self.phase = Some(Phase::BackOut);
+            return Ok(());
+        }
         if ok {
             self.attempt = 0;
             self.phase = match phase {
+                Phase::BackOut => Some(Phase::Route(0)),
                 Phase::Lay => Some(Phase::Route(0)),
                 Phase::Route(j) if j as usize + 1 < route_len => Some(Phase::Route(j + 1)),
                 Phase::Route(_) if self.p.dress_m > 0.0 => Some(Phase::Dress),
                 Phase::Route(_) | Phase::Dress => None,
             };
             Ok(())
-        } else if self.attempt < self.p.retries && !matches!(phase, Phase::Dress) && !(matches!(phase, Phase::Route(j) if j as usize + 1 == route_len) && a_end >= self.target.map(|t| t.1).unwrap_or(0.0) - 25f64.to_radians()) {
+        } else if self.attempt < self.p.retries && !matches!(phase, Phase::Dress) && !last_chord_without_nip {
             self.attempt += 1;
             self.retries += 1;
             Ok(())
@@ -632,6 +671,59 @@ mod tests {
         let c = alone.next_action_with(&v, Some(&[crossing, far])).unwrap().unwrap();
         assert_eq!(c.pick_arc_m, a.pick_arc_m);
         assert_eq!(c.place_m, a.place_m);
+    }
+
+    /// A rope whose end lies `end_deg` round a 2 cm pole (from the exit, counter-clockwise), at
+    /// `end_rho` from its axis, with no crossing (the tuck went over, not under).
+    fn wound(end_deg: f64, end_rho: f64) -> RopeView {
+        let (cx, cy, exit) = (0.7, 0.0, 0.0);
+        let mut cl = Vec::new();
+        let n = 60;
+        for i in 0..=n {
+            let u = i as f64 / n as f64;
+            let a = exit + u * end_deg.to_radians();
+            let rho = 0.021 + u * (end_rho - 0.021) + 0.04 * (1.0 - u) * u;
+            cl.push([cx + rho * a.cos(), cy + rho * a.sin(), 0.005 + 0.02 * (1.0 - u)]);
+        }
+        RopeView { centreline_m: cl, pole_xy_m: [cx, cy], pole_radius_m: 0.02, diameter_m: 0.01, exit_rad: exit }
+    }
+
+    #[test]
+    fn a_last_chord_without_the_nip_is_backed_out_and_the_tuck_redone() {
+        let p = ExpertParams { back_outs: 2, ..ExpertParams::default() };
+        let mut ex = Expert::new(p, 5);
+        let last = ex.route().len() - 1;
+        // The expert believes it just ran the last chord of the route.
+        let before = wound(300.0, 0.10);
+        let _ = ex.frame(&before);
+        ex.phase = Some(Phase::Route(last as u16));
+        ex.target = Some(*ex.route().last().unwrap());
+        let past = wound(400.0, 0.05);
+        assert!(diagram(&past).is_some_and(|d| !d.half_hitch), "the test rope has no nip");
+        assert!(ex.observe(&past).is_ok(), "a back-out, not a give-up");
+        assert_eq!(ex.phase(), Some(Phase::BackOut));
+        let f = ex.frame(&past);
+        let a = ex.next_action(&past).unwrap().unwrap();
+        assert_eq!(a.phase, Phase::BackOut);
+        // The end goes back before the standing part, at the wrap's radius, on a clear chord.
+        let (rho, alpha) = f.polar([a.place_m[0], a.place_m[1]]);
+        let alpha = if alpha < 0.0 { alpha + TAU } else { alpha };
+        assert!(alpha < TAU - 10f64.to_radians() && alpha > 250f64.to_radians(), "α {}", alpha.to_degrees());
+        assert!((rho - ex.p.wrap_rho_m).abs() < ex.p.jitter_rho_m + 1e-9, "ρ {rho}");
+        let min_d = f.radius_m + 0.005 + ex.p.clearance_m;
+        assert!(chord_distance(&f, [a.pick_m[0], a.pick_m[1]], [a.place_m[0], a.place_m[1]]) >= min_d);
+        // Backed out: the route starts again from where the end now is.
+        assert!(ex.observe(&wound(330.0, 0.12)).is_ok());
+        assert!(matches!(ex.phase(), Some(Phase::Route(_))));
+        // Still past after a back-out: retried like any phase, then given up.
+        let mut ex2 = Expert::new(p, 5);
+        let _ = ex2.frame(&before);
+        ex2.phase = Some(Phase::BackOut);
+        for _ in 0..ex2.p.retries {
+            assert!(ex2.observe(&past).is_ok());
+            assert_eq!(ex2.phase(), Some(Phase::BackOut));
+        }
+        assert!(matches!(ex2.observe(&past), Err(ExpertStop::PhaseFailed { phase: Phase::BackOut, .. })));
     }
 
     #[test]

@@ -74,7 +74,7 @@ impl Default for PullTest {
         PullTest {
             load: Load::StandingPart { off_m: 0.03 },
             table_friction: Some(0.05),
-            distance_m: 0.06,
+            distance_m: 0.10,
             speed_m_s: 0.02,
             hold_s: 2.0,
             settle_s: 1.0,
@@ -84,7 +84,7 @@ impl Default for PullTest {
             standing_radial: false,
             max_tail_slip_m: None,
             winding_to_nip: false,
-            max_force_n: None,
+            max_force_n: Some(5.0),
         }
     }
 }
@@ -98,10 +98,8 @@ impl PullTest {
     pub fn snug() -> Self {
         PullTest {
             load: Load::Turn { alpha_rad: std::f64::consts::PI },
-            distance_m: 0.10,
             max_tail_slip_m: Some(0.02),
             winding_to_nip: true,
-            max_force_n: Some(5.0),
             ..PullTest::default()
         }
     }
