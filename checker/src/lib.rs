@@ -441,7 +441,6 @@ fn polar_angle(x: f64, y: f64, pole: &Pole) -> f64 {
     (y - pole.y_m).atan2(x - pole.x_m)
 }
 
-/// Polar angle about the pole axis, unwrapped along the rope.
 /// φ at arc length `s` (clamped to the rope), linear between samples.
 fn phi_at(s_m: &[f64], phi: &[f64], s: f64) -> f64 {
     let i = s_m.partition_point(|&x| x <= s);
@@ -456,6 +455,7 @@ fn phi_at(s_m: &[f64], phi: &[f64], s: f64) -> f64 {
     phi[i - 1] + t * (phi[i] - phi[i - 1])
 }
 
+/// Polar angle about the pole axis, unwrapped along the rope.
 fn unwrapped_phi(pts: &[[f64; 3]], pole: &Pole) -> Vec<f64> {
     let mut phi = Vec::with_capacity(pts.len());
     let mut prev = polar_angle(pts[0][0], pts[0][1], pole);

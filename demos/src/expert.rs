@@ -508,9 +508,10 @@ impl Expert {
                 // needs is the standing part laid out along α = 0, so a point on that ray,
                 // short of its place by less than 6 cm, counts.
                 let (rho, a) = f.polar([p[0], p[1]]);
-                let lateral_m = rho * wrap_pi(a - t.1).sin().abs();
-                let short_m = t.0 - rho;
-                let on_ray = self.lay_clipped && lateral_m < 0.03 && (-0.03..0.06).contains(&short_m);
+                let da = wrap_pi(a - t.1);
+                let lateral_m = rho * da.sin().abs();
+                let short_m = t.0 - rho * da.cos();
+                let on_ray = self.lay_clipped && da.cos() > 0.0 && lateral_m < 0.03 && (-0.03..0.06).contains(&short_m);
                 (d < 0.03 || on_ray, format!("standing point {:.1} cm from its place ({:.1} cm off the ray, {:.1} cm short)", d * 100.0, lateral_m * 100.0, short_m * 100.0))
             }
             Phase::Route(j) => {

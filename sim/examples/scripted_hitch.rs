@@ -193,6 +193,6 @@ fn main() {
                 println!("trace {:.4} m lag {:.5} m force {:.3} N", t[0], t[1], t[2]);
             }
         }
-        println!("PULL holds {} {:?} seg {:?} pulled {:.3} slipped {} lag {:.4} force {:.2} N end_move {:.4} w {:.2}/{:.2}/{:.2} hh {}/{} minseg {:.4} tail {:?} turn w {:?}", r.holds, r.reasons, r.grasped_segment, r.pulled_m, r.slipped, r.max_lag_m, r.max_force_n, r.end_move_m, r.winding_before, r.winding_loaded, r.winding_after, r.half_hitch_loaded, r.half_hitch_after, r.min_segment_distance_m, r.tail_m, r.turn_winding);
+        println!("PULL holds {} {:?} seg {:?} pulled {:.3} slipped {} lag {:.4} force {:.2} N awake {} end_move {:.4} w {:.2}/{:.2}/{:.2} hh {}/{} minseg {:.4} tail {:?} turn w {:?}", r.holds, r.reasons, r.grasped_segment, r.pulled_m, r.slipped, r.max_lag_m, r.max_force_n, r.min_trees_awake, r.end_move_m, r.winding_before, r.winding_loaded, r.winding_after, r.half_hitch_loaded, r.half_hitch_after, r.min_segment_distance_m, r.tail_m, r.turn_winding);
     }
 }

@@ -117,6 +117,8 @@ pub struct PullReport {
     pub max_lag_m: f64,
     /// Largest force the grasp's weld transmitted during the pull and the hold, N.
     pub max_force_n: f64,
+    /// Fewest trees MuJoCo had awake during the hold (the rope must stay awake under load).
+    pub min_trees_awake: usize,
     /// Every 25 steps of the pull: hand travel (m), grasp lag (m), grasp force (N).
     pub trace: Vec<[f64; 3]>,
     /// Largest working-end displacement relative to the pole (under load or after), m.
@@ -181,6 +183,7 @@ pub fn pull_test(w: &mut World, ex: &mut Executor, f: &PoleFrame, p: &PullTest) 
         }
     };
     let yaw = ex.tcp.rotation.euler_angles().2;
+    w.set_sleep_allowed(false);
     if p.table_friction.is_some() {
         w.set_test_table_friction(p.table_friction);
     }
@@ -218,18 +221,21 @@ pub fn pull_test(w: &mut World, ex: &mut Executor, f: &PoleFrame, p: &PullTest) 
         ex.tcp = goal;
         ex.step(w, true)?;
         max_lag = max_lag.max(w.grasp_lag_m);
-        max_force_n = max_force_n.max(w.grasp_force_n());
+        let force_n = w.grasp_force_n();
+        max_force_n = max_force_n.max(force_n);
         track(w, &mut end_move);
         if i % 25 == 0 {
-            trace.push([s, w.grasp_lag_m, w.grasp_force_n()]);
+            trace.push([s, w.grasp_lag_m, force_n]);
         }
         if w.slips == slips0 {
             pulled = s;
         }
-        force_reached = p.max_force_n.is_some_and(|lim| w.grasp_force_n() >= lim);
+        force_reached = p.max_force_n.is_some_and(|lim| force_n >= lim);
     }
+    let mut min_trees_awake = usize::MAX;
     for _ in 0..(p.hold_s / crate::world::TIMESTEP_S).round() as usize {
         ex.step(w, true)?;
+        min_trees_awake = min_trees_awake.min(w.trees_awake());
         max_lag = max_lag.max(w.grasp_lag_m);
         max_force_n = max_force_n.max(w.grasp_force_n());
         track(w, &mut end_move);
@@ -243,6 +249,7 @@ pub fn pull_test(w: &mut World, ex: &mut Executor, f: &PoleFrame, p: &PullTest) 
     ex.wait(w, p.settle_s, false)?;
     track(w, &mut end_move);
     w.set_test_table_friction(None);
+    w.set_sleep_allowed(true);
     let after = diagram(w);
     let min_seg = ex.monitor.min_segment_distance_m;
     let mut reasons = Vec::new();
@@ -309,6 +316,7 @@ pub fn pull_test(w: &mut World, ex: &mut Executor, f: &PoleFrame, p: &PullTest) 
         slipped,
         max_lag_m: max_lag,
         max_force_n,
+        min_trees_awake,
         trace,
         end_move_m: end_move,
         winding_before: before.winding_turns,

@@ -122,6 +122,8 @@ pub struct World {
     pub stratum: InitialStratum,
     /// The table's own contact parameters while a pull test overrides them.
     table_saved: Option<TableContact>,
+    /// Per-tree sleep policies while [`World::set_sleep_allowed`] keeps everything awake.
+    sleep_saved: Vec<i32>,
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -270,6 +272,7 @@ impl World {
             grasp_lag_m: 0.0,
             stratum,
             table_saved: None,
+            sleep_saved: Vec::new(),
         };
         w.data.forward();
         let n = (settle_s / TIMESTEP_S).round() as usize;
@@ -324,6 +327,40 @@ impl World {
             return Err(WorldError::Diverged { time_s: t_before, what: "state reset or not finite".into() });
         }
         Ok(())
+    }
+
+    /// Lets bodies at rest fall asleep (MuJoCo's sleeping, on in the scene) or keeps every tree
+    /// awake. The pull test keeps them awake: a weld to the kinematic handle does not wake the
+    /// rope, so a rope held still under load could fall asleep and hide a slow creep. Sets the
+    /// compiled per-tree sleep policy (restored when allowed again).
+    pub fn set_sleep_allowed(&mut self, allowed: bool) {
+        let m = self.model.ffi();
+        let n = m.ntree.max(0) as usize;
+        if m.tree_sleep_policy.is_null() {
+            return;
+        }
+        // SAFETY: tree_sleep_policy is a C array of ntree ints owned by the model; MuJoCo reads
+        // it afresh at every step's sleep update; no Rust reference into it is alive and the
+        // model is not shared with another thread (World owns model and data).
+        unsafe {
+            let pol = m.tree_sleep_policy;
+            if !allowed && self.sleep_saved.is_empty() {
+                for t in 0..n {
+                    self.sleep_saved.push(*pol.add(t));
+                    *pol.add(t) = mujoco_rs::mujoco_c::mjtSleepPolicy::mjSLEEP_NEVER as i32;
+                }
+            } else if allowed && self.sleep_saved.len() == n {
+                for t in 0..n {
+                    *pol.add(t) = self.sleep_saved[t];
+                }
+                self.sleep_saved.clear();
+            }
+        }
+    }
+
+    /// Trees (independent body chains) awake after the last step.
+    pub fn trees_awake(&self) -> usize {
+        self.data.ffi().ntree_awake.max(0) as usize
     }
 
     /// Force the grasp's weld transmits after the last step (its translational rows), N; 0

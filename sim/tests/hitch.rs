@@ -115,7 +115,8 @@ fn snug_tie_and_pull(variant: TieVariant) -> (hitch_checker::DiagramReport, TieO
 fn a_snug_half_hitch_holds_under_the_pull_test() {
     let (r, out, tie_min_m, p) = snug_tie_and_pull(TieVariant::HalfHitch);
     assert!(r.half_hitch, "{r:?}");
-    assert!(out.all_held && tie_min_m > 0.8 * 0.010, "held {}, min segment distance {tie_min_m}", out.all_held);
+    let d = hitch_sim::world::snug_config(cfg()).rope_diameter_m;
+    assert!(out.all_held && tie_min_m > 0.8 * d, "held {}, min segment distance {tie_min_m}", out.all_held);
     assert!(p.holds, "{:?}", p.reasons);
     let limit_n = PullTest::snug().max_force_n.unwrap_or(f64::INFINITY);
     assert!(p.max_force_n >= limit_n && !p.slipped, "taut to the load limit, grasp held: {p:?}");
