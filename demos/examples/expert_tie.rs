@@ -19,6 +19,11 @@ fn main() {
     if std::env::var_os("SNUGWORLD").is_some() {
         cfg = hitch_sim::world::snug_config(cfg);
     }
+    // STIFF=iterations: stiff rope–rope contact with that many CG iterations.
+    if let Some(n) = std::env::var("STIFF").ok().and_then(|v| v.parse().ok()) {
+        cfg.rope_contact = rt_config::RopeContact::Stiff;
+        cfg.solver_iterations = n;
+    }
     let envf = |k: &str| std::env::var(k).ok().and_then(|v| v.parse::<f64>().ok());
     let mut params = ExpertParams::default();
     if let Some(v) = envf("WRAP_RHO") {

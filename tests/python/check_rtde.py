@@ -42,8 +42,10 @@ def main():
         fail(f"only {len(ts)} samples recorded in 1 s at 500 Hz")
     diffs = [b - a for a, b in zip(ts, ts[1:])]
     # ur_rtde's recorder samples the client's latest state on its own thread, so a step can
-    # repeat (0) or skip (4 ms) a package; every step must still be whole 2 ms cycles, nearly
-    # all exactly one, and the mean exactly one cycle per sample.
+    # repeat (0) or skip (4 ms) a package — how often depends on that thread's scheduling (on
+    # this shared 2-core VM 87-100 % of steps were exactly one cycle); every step must still be
+    # whole 2 ms cycles, most exactly one, and the mean one cycle per sample (a server that
+    # skipped or doubled cycles fails the mean).
     off_grid = [d for d in diffs if abs(d / 0.002 - round(d / 0.002)) > 1e-6]
     one_cycle = sum(1 for d in diffs if abs(d - 0.002) < 1e-6)
     mean_step = (ts[-1] - ts[0]) / (len(ts) - 1)
@@ -53,7 +55,7 @@ def main():
     report["mean_step_s"] = mean_step
     if off_grid:
         fail(f"{len(off_grid)} timestamp steps are not whole 2 ms cycles (e.g. {off_grid[:5]})")
-    if one_cycle / len(diffs) < 0.9 or abs(mean_step - 0.002) > 0.0001:
+    if one_cycle / len(diffs) < 0.75 or abs(mean_step - 0.002) > 0.0001:
         fail(f"timestamps do not advance 2 ms per sample: {one_cycle}/{len(diffs)} exact, mean {mean_step}")
 
     q = r.getActualQ()
