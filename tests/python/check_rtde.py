@@ -41,21 +41,26 @@ def main():
     if len(ts) < 300:
         fail(f"only {len(ts)} samples recorded in 1 s at 500 Hz")
     diffs = [b - a for a, b in zip(ts, ts[1:])]
-    # ur_rtde's recorder samples the client's latest state on its own thread, so a step can
-    # repeat (0) or skip (4 ms) a package — how often depends on that thread's scheduling (on
-    # this shared 2-core VM 87-100 % of steps were exactly one cycle); every step must still be
-    # whole 2 ms cycles, most exactly one, and the mean one cycle per sample (a server that
-    # skipped or doubled cycles fails the mean).
+    # ur_rtde's recorder samples the client's latest state on its own ~500 Hz thread, so a step
+    # can repeat (0) or skip (4 ms) a package: when its sampling instants fall near the package
+    # arrivals (a phase that varies from run to run) that happens on many steps — 67-87 % exact
+    # steps were seen in clean CI runs whose mean was exactly one cycle. So: every step whole
+    # 2 ms cycles, none longer than one skipped sample (4 ms), the mean one cycle per sample (a
+    # server that skipped or doubled cycles fails it), and at least half exactly one.
     off_grid = [d for d in diffs if abs(d / 0.002 - round(d / 0.002)) > 1e-6]
+    long_steps = [d for d in diffs if d > 0.004 + 1e-6]
     one_cycle = sum(1 for d in diffs if abs(d - 0.002) < 1e-6)
     mean_step = (ts[-1] - ts[0]) / (len(ts) - 1)
     report["samples_1s"] = len(ts)
     report["steps_off_2ms_grid"] = len(off_grid)
+    report["steps_over_4ms"] = len(long_steps)
     report["steps_exactly_2ms_fraction"] = one_cycle / len(diffs)
     report["mean_step_s"] = mean_step
     if off_grid:
         fail(f"{len(off_grid)} timestamp steps are not whole 2 ms cycles (e.g. {off_grid[:5]})")
-    if one_cycle / len(diffs) < 0.75 or abs(mean_step - 0.002) > 0.0001:
+    if long_steps:
+        fail(f"{len(long_steps)} timestamp steps are longer than 4 ms (e.g. {long_steps[:5]})")
+    if one_cycle / len(diffs) < 0.5 or abs(mean_step - 0.002) > 0.0001:
         fail(f"timestamps do not advance 2 ms per sample: {one_cycle}/{len(diffs)} exact, mean {mean_step}")
 
     q = r.getActualQ()
