@@ -43,10 +43,13 @@ def main():
     diffs = [b - a for a, b in zip(ts, ts[1:])]
     # ur_rtde's recorder samples the client's latest state on its own ~500 Hz thread, so a step
     # can repeat (0) or skip (4 ms) a package: when its sampling instants fall near the package
-    # arrivals (a phase that varies from run to run) that happens on many steps — 67-87 % exact
-    # steps were seen in clean CI runs whose mean was exactly one cycle. So: every step whole
-    # 2 ms cycles, none longer than one skipped sample (4 ms), the mean one cycle per sample (a
-    # server that skipped or doubled cycles fails it), and at least half exactly one.
+    # arrivals (a phase that varies from run to run) that happens on many steps, and a stall of
+    # this shared VM (bench/README.md: the guest stalls for milliseconds now and then) skips
+    # more. Seen in clean CI runs on this VM: 67 % and 87 % of steps exactly one cycle, one 6 ms
+    # step — each with a mean of exactly one cycle. What the server must show: every step whole
+    # 2 ms cycles, the mean one cycle per sample (a server that skipped or doubled cycles fails
+    # it), most steps exactly one (a server repeating each package fails that), and steps over
+    # 4 ms rare (at most 2 %).
     off_grid = [d for d in diffs if abs(d / 0.002 - round(d / 0.002)) > 1e-6]
     long_steps = [d for d in diffs if d > 0.004 + 1e-6]
     one_cycle = sum(1 for d in diffs if abs(d - 0.002) < 1e-6)
@@ -58,8 +61,8 @@ def main():
     report["mean_step_s"] = mean_step
     if off_grid:
         fail(f"{len(off_grid)} timestamp steps are not whole 2 ms cycles (e.g. {off_grid[:5]})")
-    if long_steps:
-        fail(f"{len(long_steps)} timestamp steps are longer than 4 ms (e.g. {long_steps[:5]})")
+    if len(long_steps) > 0.02 * len(diffs):
+        fail(f"{len(long_steps)} of {len(diffs)} timestamp steps are longer than 4 ms (e.g. {long_steps[:5]})")
     if one_cycle / len(diffs) < 0.5 or abs(mean_step - 0.002) > 0.0001:
         fail(f"timestamps do not advance 2 ms per sample: {one_cycle}/{len(diffs)} exact, mean {mean_step}")
 
