@@ -83,7 +83,7 @@ fn the_pull_test_rejects_an_untucked_wrap() {
 }
 
 #[test]
-#[ignore = "the scripted tie is formed but does not hold yet: under the standing-part pull the end slides ~10 cm back through the nip, whose over strand (the slack standing part at the hole) carries no load (docs/sim.md, 'Pull test')"]
+#[ignore = "the default world's tie is formed but does not hold: under the standing-part pull it slides below 2 N (5 N is the load), the end comes back through the nip, whose over strand (the slack standing part at the hole) carries no load; the snug scenario's tie holds (tests below; docs/sim.md, 'Pull test')"]
 fn a_scripted_half_hitch_holds_under_the_pull_test() {
     let mut t = tie(1, TieVariant::HalfHitch);
     let f = t.plan.frame_with_sense(&t.world, t.out.sense);
