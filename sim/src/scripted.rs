@@ -355,7 +355,7 @@ impl Default for HalfHitchPlan {
 
 impl HalfHitchPlan {
     /// The fourth round's snug half hitch (docs/sim.md, "Fourth round"; not the default): for a
-    /// 0.5 m rope with the hole at 18 mm on [`crate::world::PhysicsOptions::snug`]. A 5 cm hole
+    /// 0.5 m rope with the hole at 18 mm on [`crate::world::snug_config`]. A 5 cm hole
     /// leg placed 9 cm out, the end tucked under the hole leg and carried 150° on past it round
     /// the pole (more wrap for the capstan), lifted 5 cm and carried out to 14 cm over the
     /// first turn, then pulled through along the wrap until the grasp lags 6 mm (≤ 10 cm).

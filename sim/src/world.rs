@@ -185,17 +185,6 @@ impl PhysicsOptions {
             rope_friction: cfg.rope_friction,
         }
     }
-
-    /// [`PhysicsOptions::stiff_rope_rope`] with the rope's friction at 1.0 (nylon on nylon
-    /// 0.8–1.0): the physics of the snug tie (`HalfHitchPlan::snug`).
-    pub fn snug() -> Self {
-        PhysicsOptions { rope_friction: Some(1.0), ..PhysicsOptions::stiff_rope_rope() }
-    }
-
-    /// The fourth round's snug-tie physics: stiff rope–rope contact, 100 CG iterations.
-    pub fn stiff_rope_rope() -> Self {
-        PhysicsOptions { stiff_rope_rope: true, iterations: 100, rope_friction: None }
-    }
 }
 
 impl World {
@@ -205,7 +194,8 @@ impl World {
         World::new_with(cfg, seed, settle_s, &PhysicsOptions::from_config(cfg))
     }
 
-    /// [`World::new`] with non-default contact/solver options.
+    /// [`World::new`] with `phys` instead of the contact/solver keys of `cfg` (experiments; the
+    /// config's `rope_contact`, `solver_iterations` and `rope_friction` are ignored here).
     pub fn new_with(cfg: &SimConfig, seed: u64, settle_s: f64, phys: &PhysicsOptions) -> Result<World, WorldError> {
         load_plugins(&cfg.mujoco_plugin_dir)?;
         let mut rope = RopeParams::from_config(cfg);
