@@ -25,7 +25,16 @@ fn main() {
         cfg.solver_iterations = n;
     }
     let envf = |k: &str| std::env::var(k).ok().and_then(|v| v.parse::<f64>().ok());
+    if let Some(v) = envf("ROPE_MU") {
+        cfg.rope_friction = Some(v);
+    }
     let mut params = ExpertParams::default();
+    if let Some(v) = envf("DRESS") {
+        params.dress_m = v;
+    }
+    if let Some(v) = envf("BACKOUTS") {
+        params.back_outs = v as u32;
+    }
     if let Some(v) = envf("WRAP_RHO") {
         params.wrap_rho_m = v;
     }
@@ -95,7 +104,7 @@ fn main() {
         if ok && std::env::var_os("PULL").is_some() {
             let lay = *cell.world.layout();
             let f = hitch_sim::scripted::PoleFrame { centre: lay.pole_xy_m, radius_m: lay.pole_radius_m, exit_rad: lay.exit_angle_rad, sense: ex.sense().unwrap_or(1.0) };
-            let mut exe = hitch_sim::scripted::Executor::new([obs.p_m[0], obs.p_m[1]], hitch_sim::scripted::ExecParams::default());
+            let mut exe = hitch_sim::scripted::Executor::new([lay.pole_xy_m[0], lay.pole_xy_m[1]], hitch_sim::scripted::ExecParams::default());
             let mut pt = if std::env::var_os("SNUGPULL").is_some() { hitch_sim::hitch_test::PullTest::snug() } else { hitch_sim::hitch_test::PullTest::default() };
             if let Some(x) = std::env::var("TAILSLIP").ok().and_then(|v| v.parse().ok()) {
                 pt.max_tail_slip_m = Some(x);

@@ -184,9 +184,6 @@ pub fn pull_test(w: &mut World, ex: &mut Executor, f: &PoleFrame, p: &PullTest) 
     };
     let yaw = ex.tcp.rotation.euler_angles().2;
     w.set_sleep_allowed(false);
-    if p.table_friction.is_some() {
-        w.set_test_table_friction(p.table_friction);
-    }
     let hover = ex.params.hover_z_m;
     let saved = ex.params.speed_m_s;
     let t = ex.tcp.translation.vector;
@@ -198,6 +195,11 @@ pub fn pull_test(w: &mut World, ex: &mut Executor, f: &PoleFrame, p: &PullTest) 
         GraspState::Holding { segment } => Some(segment),
         _ => None,
     };
+    // The table goes slippery only once the rope is held: lowered before, the rope (bent, on a
+    // frictionless table) creeps out from under the descending gripper before the jaws close.
+    if p.table_friction.is_some() {
+        w.set_test_table_friction(p.table_friction);
+    }
     let slips0 = w.slips;
     let mut max_lag = 0.0f64;
     let mut max_force_n = 0.0f64;
