@@ -425,7 +425,7 @@ impl RopeClusterer {
         }
 
         // K-means per cluster: best of n_init k-means++ runs on the coreset, then Lloyd on the
-        // cluster's points from there (can only lower the inertia).
+        // cluster's points from there (over-relaxed, ending on plain steps: `kmeans::OVER_RELAX`).
         let mut iterations = 0;
         let mut kp = 0;
         for j in 0..kept {

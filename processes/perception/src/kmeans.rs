@@ -1,7 +1,8 @@
 //! K-means (Lloyd's algorithm with Hamerly's bounds) seeded by greedy k-means++, as
 //! scikit-learn does it (2 + ⌊ln k⌋ candidates per step, the one lowering the potential most is
-//! kept), with a seeded RNG. Run to convergence: until no point changes its centre (or
-//! `max_iter`). No allocation after construction.
+//! kept), with a seeded RNG. Run to convergence: until no point changes its centre or the total
+//! squared centre shift is within scikit-learn's tol (or `max_iter`). The polish on the points
+//! over-relaxes its steps ([`OVER_RELAX`]). No allocation after construction.
 //!
 //! Input order matters to seeding, so callers pass points in a canonical order (perception uses
 //! the DBSCAN grid order, which does not depend on the input order).
@@ -46,6 +47,8 @@ impl Group {
 }
 
 pub struct KMeans {
+    /// Over-relaxation of the grouped polish on the points ([`OVER_RELAX`]; 1 = plain Lloyd).
+    pub over_relax: f64,
     capacity: usize,
     // Per group (refine_grouped): whole-group assignment and bounds, or split into points.
     g_assign: Vec<u32>,
@@ -74,7 +77,9 @@ fn d2(a: &[f64; 3], b: &[f64; 3]) -> f64 {
 
 impl KMeans {
     pub fn new(capacity: usize, max_k: usize) -> KMeans {
+        assert!(max_k <= MAX_K, "k-means handles k ≤ {MAX_K}");
         KMeans {
+            over_relax: OVER_RELAX,
             capacity,
             max_k,
             g_assign: vec![0; capacity],
@@ -194,7 +199,8 @@ impl KMeans {
         assert!(n <= self.capacity && k <= self.max_k && n >= k, "k-means sized too small");
         self.ones[..n].fill(1.0);
         let w = core::mem::take(&mut self.ones);
-        let r = self.lloyd(pts, &w[..n], k, max_iter, centers);
+        let beta = self.over_relax;
+        let r = self.lloyd_tol(pts, &w[..n], k, max_iter, centers, TOL, beta);
         self.ones = w;
         r
     }
@@ -253,6 +259,7 @@ impl KMeans {
 
         let mut iterations = 0;
         let mut converged = false;
+        let (mut beta, mut prev_shift2) = (self.over_relax, f64::INFINITY);
         while iterations < max_iter {
             iterations += 1;
             if self.counts[..k].iter().any(|&c| c <= 0.0) {
@@ -268,12 +275,22 @@ impl KMeans {
                 }
             }
             let ones = core::mem::take(&mut self.ones);
-            let mv = self.step_centres(pts, &ones[..n], k, centers);
+            let relaxed = beta != 1.0;
+            let mv = self.step_centres(pts, &ones[..n], k, centers, beta);
             self.ones = ones;
             if mv.shift2 <= tol {
-                converged = true;
-                break;
+                if relaxed {
+                    // Within tolerance, but the centres overshot: end on a plain step.
+                    beta = 1.0;
+                } else {
+                    converged = true;
+                    break;
+                }
             }
+            if mv.shift2 > prev_shift2 {
+                beta = 1.0;
+            }
+            prev_shift2 = mv.shift2;
             self.update_half_sep(k, centers);
             let mut changed = 0;
             for (gi, g) in groups.iter().enumerate() {
@@ -328,6 +345,11 @@ impl KMeans {
                 }
             }
             if changed == 0 {
+                if relaxed {
+                    // The centres overshot their means: one plain step lands them there.
+                    beta = 1.0;
+                    continue;
+                }
                 converged = true;
                 break;
             }
@@ -372,17 +394,19 @@ impl KMeans {
         centers: &mut [[f64; 3]],
     ) -> KMeansResult {
         assert!(pts.len() <= self.capacity && k <= self.max_k && pts.len() >= k && w.len() >= pts.len());
-        self.lloyd_tol(pts, w, k, max_iter, centers, 0.0)
+        self.lloyd_tol(pts, w, k, max_iter, centers, 0.0, 1.0)
     }
 
     fn lloyd(&mut self, pts: &[[f64; 3]], w: &[f64], k: usize, max_iter: usize, centers: &mut [[f64; 3]]) -> KMeansResult {
-        self.lloyd_tol(pts, w, k, max_iter, centers, TOL)
+        self.lloyd_tol(pts, w, k, max_iter, centers, TOL, 1.0)
     }
 
     /// Lloyd with Hamerly's bounds; stops when no point changes its centre or the total squared
     /// centre shift is ≤ `tol_rel` × the mean per-axis variance (scikit-learn's rule with its
-    /// default tol = TOL).
-    fn lloyd_tol(&mut self, pts: &[[f64; 3]], w: &[f64], k: usize, max_iter: usize, centers: &mut [[f64; 3]], tol_rel: f64) -> KMeansResult {
+    /// default tol = TOL). `beta` > 1 over-relaxes the steps ([`OVER_RELAX`]); the coreset stages
+    /// run plain (1): on their few hundred weighted points over-relaxation took more
+    /// iterations, not fewer (36 → 67 on the frame's cluster).
+    fn lloyd_tol(&mut self, pts: &[[f64; 3]], w: &[f64], k: usize, max_iter: usize, centers: &mut [[f64; 3]], tol_rel: f64, beta: f64) -> KMeansResult {
         let n = pts.len();
         let tol = tol_rel * mean_variance(pts, &w[..n]);
         // Initial assignment: nearest and second-nearest centre.
@@ -398,13 +422,23 @@ impl KMeans {
         }
         let mut iterations = 0;
         let mut converged = false;
+        let (mut beta, mut prev_shift2) = (beta, f64::INFINITY);
         while iterations < max_iter {
             iterations += 1;
-            let mv = self.step_centres(pts, w, k, centers);
+            let relaxed = beta != 1.0;
+            let mv = self.step_centres(pts, w, k, centers, beta);
             if mv.shift2 <= tol {
-                converged = true;
-                break;
+                if relaxed {
+                    beta = 1.0;
+                } else {
+                    converged = true;
+                    break;
+                }
             }
+            if mv.shift2 > prev_shift2 {
+                beta = 1.0;
+            }
+            prev_shift2 = mv.shift2;
             self.update_half_sep(k, centers);
             // Reassign with Hamerly's test.
             let mut changed = 0;
@@ -412,6 +446,11 @@ impl KMeans {
                 changed += self.hamerly_point(i, pts, w[i], k, centers, &mv) as usize;
             }
             if changed == 0 {
+                if relaxed {
+                    // The centres overshot their means: one plain step lands them there.
+                    beta = 1.0;
+                    continue;
+                }
                 converged = true;
                 break;
             }
@@ -433,7 +472,7 @@ impl KMeans {
 
     /// Moves the centres to their means (an emptied centre takes the worst-served point, by
     /// the per-point upper bounds) and records how far each moved.
-    fn step_centres(&mut self, pts: &[[f64; 3]], w: &[f64], k: usize, centers: &mut [[f64; 3]]) -> Moves {
+    fn step_centres(&mut self, pts: &[[f64; 3]], w: &[f64], k: usize, centers: &mut [[f64; 3]], mut beta: f64) -> Moves {
         let n = pts.len();
         for j in 0..k {
             let c = self.counts[j];
@@ -457,13 +496,21 @@ impl KMeans {
                 self.new_centers[j] = p;
                 self.upper[far] = 0.0;
                 self.lower[far] = 0.0;
+                // A relocation step is a plain one.
+                beta = 1.0;
             }
         }
         let mut mv = Moves { shift2: 0.0, max_move: 0.0, arg_max: 0, second_move: 0.0 };
         for j in 0..k {
             let m2 = d2(&centers[j], &self.new_centers[j]);
+            // The plain Lloyd shift decides convergence; the centre goes `beta` times as far
+            // (a relocated centre exactly to its point).
             mv.shift2 += m2;
-            let m = m2.sqrt();
+            if beta != 1.0 {
+                let (c, t) = (centers[j], self.new_centers[j]);
+                self.new_centers[j] = [c[0] + beta * (t[0] - c[0]), c[1] + beta * (t[1] - c[1]), c[2] + beta * (t[2] - c[2])];
+            }
+            let m = d2(&centers[j], &self.new_centers[j]).sqrt();
             self.moved[j] = m;
             if m > mv.max_move {
                 mv.second_move = mv.max_move;
@@ -479,14 +526,17 @@ impl KMeans {
 
     /// Half the distance from each centre to its nearest other centre.
     fn update_half_sep(&mut self, k: usize, centers: &[[f64; 3]]) {
+        // Each pair once (squared minima first, one root per centre).
+        let mut m = [f64::INFINITY; MAX_K];
         for j in 0..k {
-            let mut m = f64::INFINITY;
-            for jj in 0..k {
-                if jj != j {
-                    m = m.min(d2(&centers[j], &centers[jj]));
-                }
+            for jj in j + 1..k {
+                let d = d2(&centers[j], &centers[jj]);
+                m[j] = m[j].min(d);
+                m[jj] = m[jj].min(d);
             }
-            self.half_sep[j] = if k > 1 { 0.5 * m.sqrt() } else { f64::INFINITY };
+        }
+        for j in 0..k {
+            self.half_sep[j] = if k > 1 { 0.5 * m[j].sqrt() } else { f64::INFINITY };
         }
     }
 
@@ -541,6 +591,11 @@ struct Moves {
 
 /// Relative tolerance of the centre-shift stopping rule (scikit-learn's default `tol`).
 pub const TOL: f64 = 1e-4;
+/// Over-relaxed Lloyd: each centre moves this many times its step to the mean. Lloyd creeps on
+/// a rope (a chain of centres, each step passing a small shift on to the next); the fixed
+/// points are the same (step zero), convergence is still judged on the plain step, and a step
+/// that grows the shift falls back to plain Lloyd for good.
+pub const OVER_RELAX: f64 = 1.6;
 
 /// Mean over x, y, z of the weighted variance.
 fn mean_variance(pts: &[[f64; 3]], w: &[f64]) -> f64 {
@@ -664,6 +719,8 @@ mod tests {
     fn hamerly_agrees_with_plain_lloyd_from_the_same_seeds() {
         let pts = cloud(3000, 1);
         let mut km = KMeans::new(3000, 32);
+        // Same iterates as the reference: plain Lloyd steps.
+        km.over_relax = 1.0;
         for k in [1, 2, 7, 20] {
             let mut c = vec![[0.0; 3]; k];
             let r = km.run(&pts, k, 42, 300, &mut c);
@@ -675,6 +732,35 @@ mod tests {
             km.seed(&pts, &ones, k, &mut rng, &mut seeds);
             let ref_inertia = plain_lloyd(&pts, &mut seeds, 300);
             assert!((r.inertia - ref_inertia).abs() <= 1e-9 * ref_inertia.max(1e-12), "k {k}: {} vs {ref_inertia}", r.inertia);
+        }
+    }
+
+    #[test]
+    fn over_relaxed_lloyd_converges_as_plain_lloyd_does_and_no_worse() {
+        let pts = cloud(3000, 1);
+        let (mut fast, mut plain) = (KMeans::new(3000, 32), KMeans::new(3000, 32));
+        plain.over_relax = 1.0;
+        assert!(fast.over_relax > 1.0);
+        // (Fewer iterations is the frame's gain, 16 → 10 polish steps: a benchmark matter; on
+        // this small curve the counts come out about even.)
+        for (k, seed) in [(2, 1), (7, 2), (20, 3), (20, 4), (20, 5)] {
+            // The polish's start: converged on a summary of the points (every 4th here).
+            let sub: Vec<[f64; 3]> = pts.iter().step_by(4).copied().collect();
+            let mut c = vec![[0.0; 3]; k];
+            plain.run(&sub, k, seed, 300, &mut c);
+            let mut cp = c.clone();
+            let r = fast.refine(&pts, k, 300, &mut c);
+            let rp = plain.refine(&pts, k, 300, &mut cp);
+            assert!(r.converged && rp.converged, "k {k}");
+            // Both end on a plain step within the tolerance: further plain Lloyd from either
+            // result gains little (scikit-learn's tol leaves up to ~1 % here).
+            for (name, c, r) in [("over-relaxed", &c, &r), ("plain", &cp, &rp)] {
+                let mut more = c.clone();
+                let further = plain_lloyd(&pts, &mut more, 300);
+                assert!(further >= r.inertia * 0.98, "k {k}, {name}: {} polishes on to {further}", r.inertia);
+            }
+            // Not a worse clustering than plain Lloyd's from the same start.
+            assert!(r.inertia <= rp.inertia * 1.005, "k {k}: over-relaxed {} vs plain {}", r.inertia, rp.inertia);
         }
     }
 
@@ -729,3 +815,4 @@ mod tests {
         assert!(r.inertia < 1e-20);
     }
 }
+
