@@ -47,7 +47,8 @@ impl Group {
 }
 
 pub struct KMeans {
-    /// Over-relaxation of the grouped polish on the points ([`OVER_RELAX`]; 1 = plain Lloyd).
+    /// Over-relaxation of the polish on the points, `refine` and `refine_grouped` ([`OVER_RELAX`];
+    /// 1 = plain Lloyd).
     pub over_relax: f64,
     capacity: usize,
     // Per group (refine_grouped): whole-group assignment and bounds, or split into points.
@@ -275,8 +276,8 @@ impl KMeans {
                 }
             }
             let ones = core::mem::take(&mut self.ones);
-            let relaxed = beta != 1.0;
             let mv = self.step_centres(pts, &ones[..n], k, centers, beta);
+            let relaxed = mv.relaxed;
             self.ones = ones;
             if mv.shift2 <= tol {
                 if relaxed {
@@ -287,7 +288,9 @@ impl KMeans {
                     break;
                 }
             }
-            if mv.shift2 > prev_shift2 {
+            // A shift that stops shrinking (growing, or level as in a 2-cycle; the margin keeps
+            // rounding from deciding) ends the over-relaxation for good.
+            if mv.shift2 >= prev_shift2 * (1.0 - 1e-9) {
                 beta = 1.0;
             }
             prev_shift2 = mv.shift2;
@@ -425,8 +428,8 @@ impl KMeans {
         let (mut beta, mut prev_shift2) = (beta, f64::INFINITY);
         while iterations < max_iter {
             iterations += 1;
-            let relaxed = beta != 1.0;
             let mv = self.step_centres(pts, w, k, centers, beta);
+            let relaxed = mv.relaxed;
             if mv.shift2 <= tol {
                 if relaxed {
                     beta = 1.0;
@@ -435,7 +438,9 @@ impl KMeans {
                     break;
                 }
             }
-            if mv.shift2 > prev_shift2 {
+            // A shift that stops shrinking (growing, or level as in a 2-cycle; the margin keeps
+            // rounding from deciding) ends the over-relaxation for good.
+            if mv.shift2 >= prev_shift2 * (1.0 - 1e-9) {
                 beta = 1.0;
             }
             prev_shift2 = mv.shift2;
@@ -500,7 +505,7 @@ impl KMeans {
                 beta = 1.0;
             }
         }
-        let mut mv = Moves { shift2: 0.0, max_move: 0.0, arg_max: 0, second_move: 0.0 };
+        let mut mv = Moves { shift2: 0.0, relaxed: beta != 1.0, max_move: 0.0, arg_max: 0, second_move: 0.0 };
         for j in 0..k {
             let m2 = d2(&centers[j], &self.new_centers[j]);
             // The plain Lloyd shift decides convergence; the centre goes `beta` times as far
@@ -583,7 +588,10 @@ impl KMeans {
 /// How the centres moved in one Lloyd step (Hamerly's bound updates need the largest two).
 #[derive(Debug, Clone, Copy)]
 struct Moves {
+    /// Σ of the plain steps' squared shifts (|mean − centre|²): what convergence is judged on.
     shift2: f64,
+    /// The step was over-relaxed (a relocation step never is).
+    relaxed: bool,
     max_move: f64,
     arg_max: usize,
     second_move: f64,
@@ -762,6 +770,87 @@ mod tests {
             // Not a worse clustering than plain Lloyd's from the same start.
             assert!(r.inertia <= rp.inertia * 1.005, "k {k}: over-relaxed {} vs plain {}", r.inertia, rp.inertia);
         }
+    }
+
+    /// Lloyd without bounds, over-relaxed on the same schedule as `lloyd_tol` (no empty
+    /// centres in its uses): (inertia, iterations, assignment).
+    fn relaxed_reference(pts: &[[f64; 3]], c: &mut [[f64; 3]], max_iter: usize, beta0: f64) -> (f64, usize, Vec<usize>) {
+        let k = c.len();
+        let tol = TOL * mean_variance(pts, &vec![1.0; pts.len()]);
+        let nearest = |c: &[[f64; 3]]| pts.iter().map(|p| nearest_two(p, c).0).collect::<Vec<_>>();
+        let means = |a: &[usize]| {
+            let mut m = vec![[0.0; 3]; k];
+            let mut n = vec![0usize; k];
+            for (i, p) in pts.iter().enumerate() {
+                for d in 0..3 {
+                    m[a[i]][d] += p[d];
+                }
+                n[a[i]] += 1;
+            }
+            assert!(n.iter().all(|&n| n > 0), "the reference has no relocation");
+            m.iter().zip(&n).map(|(s, &n)| s.map(|v| v / n as f64)).collect::<Vec<_>>()
+        };
+        let (mut beta, mut prev, mut it) = (beta0, f64::INFINITY, 0);
+        let mut a = nearest(c);
+        while it < max_iter {
+            it += 1;
+            let relaxed = beta != 1.0;
+            let m = means(&a);
+            let shift2: f64 = (0..k).map(|j| d2(&m[j], &c[j])).sum();
+            for j in 0..k {
+                c[j] = [0, 1, 2].map(|d| c[j][d] + beta * (m[j][d] - c[j][d]));
+            }
+            if shift2 <= tol {
+                if !relaxed {
+                    break;
+                }
+                beta = 1.0;
+            }
+            if shift2 >= prev * (1.0 - 1e-9) {
+                beta = 1.0;
+            }
+            prev = shift2;
+            let b = nearest(c);
+            if b == a {
+                if relaxed {
+                    beta = 1.0;
+                    continue;
+                }
+                break;
+            }
+            a = b;
+        }
+        let m = means(&a);
+        c.copy_from_slice(&m);
+        (pts.iter().enumerate().map(|(i, p)| d2(p, &c[a[i]])).sum(), it, a)
+    }
+
+    #[test]
+    fn over_relaxed_refine_follows_the_bound_free_reference() {
+        let pts = cloud(3000, 1);
+        let mut km = KMeans::new(3000, 32);
+        let mut relaxation_mattered = false;
+        for k in [2, 7, 20] {
+            let mut start = vec![[0.0; 3]; k];
+            km.run(&pts[..400], k, 5, 2, &mut start); // a rough start: several relaxed steps
+            let (mut c, mut reference, mut plain) = (start.clone(), start.clone(), start.clone());
+            let r = km.refine(&pts, k, 300, &mut c);
+            let assign = km.assignment(pts.len()).to_vec();
+            let (inertia, iterations, a) = relaxed_reference(&pts, &mut reference, 300, OVER_RELAX);
+            assert!(r.converged, "k {k}");
+            assert_eq!(r.iterations, iterations, "k {k}: iterations");
+            assert!(assign.iter().zip(&a).all(|(x, y)| *x as usize == *y), "k {k}: assignments differ");
+            assert!((r.inertia - inertia).abs() <= 1e-9 * inertia, "k {k}: {} vs {inertia}", r.inertia);
+            for (x, y) in c.iter().zip(&reference) {
+                assert!(d2(x, y) < 1e-20, "k {k}: centres {x:?} vs {y:?}");
+            }
+            // Converged on "no change" or within tol: either way every point is at its nearest
+            // centre of the previous step, and the reference agrees exactly; that relaxation took
+            // another path than plain Lloyd shows in the iterations or centres.
+            let (_, plain_it, _) = relaxed_reference(&pts, &mut plain, 300, 1.0);
+            relaxation_mattered |= plain_it != iterations || c.iter().zip(&plain).any(|(x, y)| d2(x, y) > 1e-20);
+        }
+        assert!(relaxation_mattered, "over-relaxation changed nothing");
     }
 
     #[test]
