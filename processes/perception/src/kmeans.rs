@@ -260,7 +260,7 @@ impl KMeans {
 
         let mut iterations = 0;
         let mut converged = false;
-        let (mut beta, mut prev_shift2) = (self.over_relax, f64::INFINITY);
+        let mut relax = Relaxation::new(self.over_relax);
         while iterations < max_iter {
             iterations += 1;
             if self.counts[..k].iter().any(|&c| c <= 0.0) {
@@ -276,24 +276,12 @@ impl KMeans {
                 }
             }
             let ones = core::mem::take(&mut self.ones);
-            let mv = self.step_centres(pts, &ones[..n], k, centers, beta);
-            let relaxed = mv.relaxed;
+            let mv = self.step_centres(pts, &ones[..n], k, centers, relax.beta);
             self.ones = ones;
-            if mv.shift2 <= tol {
-                if relaxed {
-                    // Within tolerance, but the centres overshot: end on a plain step.
-                    beta = 1.0;
-                } else {
-                    converged = true;
-                    break;
-                }
+            if relax.after_step(&mv, tol) {
+                converged = true;
+                break;
             }
-            // A shift that stops shrinking (growing, or level as in a 2-cycle; the margin keeps
-            // rounding from deciding) ends the over-relaxation for good.
-            if mv.shift2 >= prev_shift2 * (1.0 - 1e-9) {
-                beta = 1.0;
-            }
-            prev_shift2 = mv.shift2;
             self.update_half_sep(k, centers);
             let mut changed = 0;
             for (gi, g) in groups.iter().enumerate() {
@@ -347,12 +335,7 @@ impl KMeans {
                     changed += self.hamerly_point(i, pts, 1.0, k, centers, &mv) as usize;
                 }
             }
-            if changed == 0 {
-                if relaxed {
-                    // The centres overshot their means: one plain step lands them there.
-                    beta = 1.0;
-                    continue;
-                }
+            if relax.after_reassign(changed, &mv) {
                 converged = true;
                 break;
             }
@@ -425,37 +408,21 @@ impl KMeans {
         }
         let mut iterations = 0;
         let mut converged = false;
-        let (mut beta, mut prev_shift2) = (beta, f64::INFINITY);
+        let mut relax = Relaxation::new(beta);
         while iterations < max_iter {
             iterations += 1;
-            let mv = self.step_centres(pts, w, k, centers, beta);
-            let relaxed = mv.relaxed;
-            if mv.shift2 <= tol {
-                if relaxed {
-                    beta = 1.0;
-                } else {
-                    converged = true;
-                    break;
-                }
+            let mv = self.step_centres(pts, w, k, centers, relax.beta);
+            if relax.after_step(&mv, tol) {
+                converged = true;
+                break;
             }
-            // A shift that stops shrinking (growing, or level as in a 2-cycle; the margin keeps
-            // rounding from deciding) ends the over-relaxation for good.
-            if mv.shift2 >= prev_shift2 * (1.0 - 1e-9) {
-                beta = 1.0;
-            }
-            prev_shift2 = mv.shift2;
             self.update_half_sep(k, centers);
             // Reassign with Hamerly's test.
             let mut changed = 0;
             for i in 0..n {
                 changed += self.hamerly_point(i, pts, w[i], k, centers, &mv) as usize;
             }
-            if changed == 0 {
-                if relaxed {
-                    // The centres overshot their means: one plain step lands them there.
-                    beta = 1.0;
-                    continue;
-                }
+            if relax.after_reassign(changed, &mv) {
                 converged = true;
                 break;
             }
@@ -585,6 +552,50 @@ impl KMeans {
     }
 }
 
+/// The over-relaxation schedule of a Lloyd run: relaxed steps while the plain shift shrinks, then
+/// plain for good; a run only ends (converged) on a plain step.
+struct Relaxation {
+    beta: f64,
+    prev_shift2: f64,
+}
+
+impl Relaxation {
+    fn new(beta: f64) -> Relaxation {
+        Relaxation { beta, prev_shift2: f64::INFINITY }
+    }
+
+    /// After the centres moved: whether the run has converged (a plain step within `tol`).
+    fn after_step(&mut self, mv: &Moves, tol: f64) -> bool {
+        if mv.shift2 <= tol {
+            if !mv.relaxed {
+                return true;
+            }
+            // Within tolerance, but the centres overshot: end on a plain step.
+            self.beta = 1.0;
+        }
+        // A shift that stops shrinking (growing, or level as in a 2-cycle; the margin keeps
+        // rounding from deciding) ends the over-relaxation for good.
+        if mv.shift2 >= self.prev_shift2 * (1.0 - 1e-9) {
+            self.beta = 1.0;
+        }
+        self.prev_shift2 = mv.shift2;
+        false
+    }
+
+    /// After reassigning: whether the run has converged (no point changed after a plain step).
+    fn after_reassign(&mut self, changed: usize, mv: &Moves) -> bool {
+        if changed > 0 {
+            return false;
+        }
+        if mv.relaxed {
+            // The centres overshot their means: one plain step lands them there.
+            self.beta = 1.0;
+            return false;
+        }
+        true
+    }
+}
+
 /// How the centres moved in one Lloyd step (Hamerly's bound updates need the largest two).
 #[derive(Debug, Clone, Copy)]
 struct Moves {
@@ -668,45 +679,66 @@ fn nearest_two(p: &[f64; 3], centers: &[[f64; 3]]) -> (usize, f64, f64) {
 /// Largest k this module handles in one call (the keypoint capacity).
 const MAX_K: usize = 32;
 
-/// Lloyd's algorithm without bounds, same stopping rule: the reference the fast path is
-/// tested against.
+/// Lloyd's algorithm without bounds, same stopping rule and (for `beta` > 1) the same
+/// over-relaxation schedule as `lloyd_tol`: the reference the fast paths are tested against.
+/// An emptied centre stays where it is (the tests that compare exactly have none):
+/// (inertia, iterations, assignment).
 #[cfg(test)]
-pub(crate) fn plain_lloyd(pts: &[[f64; 3]], centers: &mut [[f64; 3]], max_iter: usize) -> f64 {
-    let k = centers.len();
+pub(crate) fn reference_lloyd(pts: &[[f64; 3]], c: &mut [[f64; 3]], max_iter: usize, beta0: f64) -> (f64, usize, Vec<usize>) {
+    let k = c.len();
     let tol = TOL * mean_variance(pts, &vec![1.0; pts.len()]);
     let nearest = |c: &[[f64; 3]]| pts.iter().map(|p| nearest_two(p, c).0).collect::<Vec<_>>();
-    let means = |a: &[usize], c: &mut [[f64; 3]]| {
-        let mut s = vec![[0.0; 3]; k];
+    // Means of an assignment; an empty centre keeps `c`'s.
+    let means = |a: &[usize], c: &[[f64; 3]]| {
+        let mut m = vec![[0.0; 3]; k];
         let mut n = vec![0usize; k];
         for (i, p) in pts.iter().enumerate() {
             for d in 0..3 {
-                s[a[i]][d] += p[d];
+                m[a[i]][d] += p[d];
             }
             n[a[i]] += 1;
         }
-        let mut shift2 = 0.0;
-        for j in 0..k {
-            if n[j] > 0 {
-                let m = [s[j][0] / n[j] as f64, s[j][1] / n[j] as f64, s[j][2] / n[j] as f64];
-                shift2 += d2(&m, &c[j]);
-                c[j] = m;
-            }
-        }
-        shift2
+        (0..k).map(|j| if n[j] > 0 { m[j].map(|v| v / n[j] as f64) } else { c[j] }).collect::<Vec<_>>()
     };
-    let mut a = nearest(centers);
-    for _ in 0..max_iter {
-        if means(&a, centers) <= tol {
-            break;
+    let (mut beta, mut prev, mut it) = (beta0, f64::INFINITY, 0);
+    let mut a = nearest(c);
+    while it < max_iter {
+        it += 1;
+        let relaxed = beta != 1.0;
+        let m = means(&a, c);
+        let shift2: f64 = (0..k).map(|j| d2(&m[j], &c[j])).sum();
+        for j in 0..k {
+            c[j] = [0, 1, 2].map(|d| c[j][d] + beta * (m[j][d] - c[j][d]));
         }
-        let b = nearest(centers);
+        if shift2 <= tol {
+            if !relaxed {
+                break;
+            }
+            beta = 1.0;
+        }
+        if shift2 >= prev * (1.0 - 1e-9) {
+            beta = 1.0;
+        }
+        prev = shift2;
+        let b = nearest(c);
         if b == a {
+            if relaxed {
+                beta = 1.0;
+                continue;
+            }
             break;
         }
         a = b;
     }
-    means(&a, centers);
-    pts.iter().enumerate().map(|(i, p)| d2(p, &centers[a[i]])).sum()
+    let m = means(&a, c);
+    c.copy_from_slice(&m);
+    (pts.iter().enumerate().map(|(i, p)| d2(p, &c[a[i]])).sum(), it, a)
+}
+
+/// [`reference_lloyd`], plain: the inertia.
+#[cfg(test)]
+pub(crate) fn plain_lloyd(pts: &[[f64; 3]], centers: &mut [[f64; 3]], max_iter: usize) -> f64 {
+    reference_lloyd(pts, centers, max_iter, 1.0).0
 }
 
 #[cfg(test)]
@@ -772,59 +804,6 @@ mod tests {
         }
     }
 
-    /// Lloyd without bounds, over-relaxed on the same schedule as `lloyd_tol` (no empty
-    /// centres in its uses): (inertia, iterations, assignment).
-    fn relaxed_reference(pts: &[[f64; 3]], c: &mut [[f64; 3]], max_iter: usize, beta0: f64) -> (f64, usize, Vec<usize>) {
-        let k = c.len();
-        let tol = TOL * mean_variance(pts, &vec![1.0; pts.len()]);
-        let nearest = |c: &[[f64; 3]]| pts.iter().map(|p| nearest_two(p, c).0).collect::<Vec<_>>();
-        let means = |a: &[usize]| {
-            let mut m = vec![[0.0; 3]; k];
-            let mut n = vec![0usize; k];
-            for (i, p) in pts.iter().enumerate() {
-                for d in 0..3 {
-                    m[a[i]][d] += p[d];
-                }
-                n[a[i]] += 1;
-            }
-            assert!(n.iter().all(|&n| n > 0), "the reference has no relocation");
-            m.iter().zip(&n).map(|(s, &n)| s.map(|v| v / n as f64)).collect::<Vec<_>>()
-        };
-        let (mut beta, mut prev, mut it) = (beta0, f64::INFINITY, 0);
-        let mut a = nearest(c);
-        while it < max_iter {
-            it += 1;
-            let relaxed = beta != 1.0;
-            let m = means(&a);
-            let shift2: f64 = (0..k).map(|j| d2(&m[j], &c[j])).sum();
-            for j in 0..k {
-                c[j] = [0, 1, 2].map(|d| c[j][d] + beta * (m[j][d] - c[j][d]));
-            }
-            if shift2 <= tol {
-                if !relaxed {
-                    break;
-                }
-                beta = 1.0;
-            }
-            if shift2 >= prev * (1.0 - 1e-9) {
-                beta = 1.0;
-            }
-            prev = shift2;
-            let b = nearest(c);
-            if b == a {
-                if relaxed {
-                    beta = 1.0;
-                    continue;
-                }
-                break;
-            }
-            a = b;
-        }
-        let m = means(&a);
-        c.copy_from_slice(&m);
-        (pts.iter().enumerate().map(|(i, p)| d2(p, &c[a[i]])).sum(), it, a)
-    }
-
     #[test]
     fn over_relaxed_refine_follows_the_bound_free_reference() {
         let pts = cloud(3000, 1);
@@ -836,7 +815,7 @@ mod tests {
             let (mut c, mut reference, mut plain) = (start.clone(), start.clone(), start.clone());
             let r = km.refine(&pts, k, 300, &mut c);
             let assign = km.assignment(pts.len()).to_vec();
-            let (inertia, iterations, a) = relaxed_reference(&pts, &mut reference, 300, OVER_RELAX);
+            let (inertia, iterations, a) = reference_lloyd(&pts, &mut reference, 300, OVER_RELAX);
             assert!(r.converged, "k {k}");
             assert_eq!(r.iterations, iterations, "k {k}: iterations");
             assert!(assign.iter().zip(&a).all(|(x, y)| *x as usize == *y), "k {k}: assignments differ");
@@ -847,7 +826,7 @@ mod tests {
             // Converged on "no change" or within tol: either way every point is at its nearest
             // centre of the previous step, and the reference agrees exactly; that relaxation took
             // another path than plain Lloyd shows in the iterations or centres.
-            let (_, plain_it, _) = relaxed_reference(&pts, &mut plain, 300, 1.0);
+            let (_, plain_it, _) = reference_lloyd(&pts, &mut plain, 300, 1.0);
             relaxation_mattered |= plain_it != iterations || c.iter().zip(&plain).any(|(x, y)| d2(x, y) > 1e-20);
         }
         assert!(relaxation_mattered, "over-relaxation changed nothing");
