@@ -194,7 +194,8 @@ impl KMeans {
         self.lloyd(pts, w, k, max_iter, centers)
     }
 
-    /// Lloyd's iterations (Hamerly's bounds) from the given centres on unit-weight points.
+    /// Lloyd's iterations (Hamerly's bounds, over-relaxed by `over_relax`) from the given centres
+    /// on unit-weight points.
     pub fn refine(&mut self, pts: &[[f64; 3]], k: usize, max_iter: usize, centers: &mut [[f64; 3]]) -> KMeansResult {
         let n = pts.len();
         assert!(n <= self.capacity && k <= self.max_k && n >= k, "k-means sized too small");
@@ -613,7 +614,7 @@ pub const TOL: f64 = 1e-4;
 /// Over-relaxed Lloyd: each centre moves this many times its step to the mean. Lloyd creeps on
 /// a rope (a chain of centres, each step passing a small shift on to the next); the fixed
 /// points are the same (step zero), convergence is still judged on the plain step, and a step
-/// that grows the shift falls back to plain Lloyd for good.
+/// whose shift does not shrink falls back to plain Lloyd for good (`Relaxation`).
 pub const OVER_RELAX: f64 = 1.6;
 
 /// Mean over x, y, z of the weighted variance.
@@ -759,8 +760,7 @@ mod tests {
     fn hamerly_agrees_with_plain_lloyd_from_the_same_seeds() {
         let pts = cloud(3000, 1);
         let mut km = KMeans::new(3000, 32);
-        // Same iterates as the reference: plain Lloyd steps.
-        km.over_relax = 1.0;
+        // (`run` is plain Lloyd after seeding, whatever `over_relax` is: the same iterates.)
         for k in [1, 2, 7, 20] {
             let mut c = vec![[0.0; 3]; k];
             let r = km.run(&pts, k, 42, 300, &mut c);
