@@ -31,6 +31,8 @@ const COORD_LIMIT: f64 = (BIAS - 3) as f64;
 /// Cells of slack when bounding distances by ring counts (covers rounding in cell coordinates).
 const CELL_SLACK: f64 = 0.01;
 const EMPTY: u64 = u64::MAX;
+/// `ins_label` of a cell not all of whose points are core.
+const MIXED: i32 = i32::MIN;
 
 #[derive(Debug, Error, PartialEq)]
 pub enum DbscanError {
@@ -63,11 +65,12 @@ struct Cell {
     hi: [f64; 3],
 }
 
-/// Tight bounding box of a cell's core points.
+/// Tight bounding box of a cell's core points, and one of them (any: the union's quick test).
 #[derive(Debug, Clone, Copy)]
 struct CoreBox {
     lo: [f64; 3],
     hi: [f64; 3],
+    rep: [f64; 3],
 }
 
 /// Reusable DBSCAN state sized for `capacity` points.
@@ -92,11 +95,13 @@ pub struct Dbscan {
     core_count: Vec<u32>,
     parent: Vec<u32>,
     cell_label: Vec<i32>,
+    /// Per cell in insertion order: its cluster when all its points are core, else `MIXED`.
+    ins_label: Vec<i32>,
     // Open-addressing hash: key → cell index (sorted order once `run` returns).
     table_key: Vec<u64>,
     table_val: Vec<u32>,
     table_bits: u32,
-    /// Per cell, its neighbour cells (±2 in x, y, z; itself first, then nearest cubes first).
+    /// Per cell, its neighbour cells (±2 in x, y, z; itself first, then ascending).
     nbr: Vec<u32>,
     nbr_start: Vec<u32>,
     /// Per cell, where the neighbours after it (in grid order) start in `nbr`.
@@ -166,6 +171,7 @@ impl Dbscan {
             core_count: Vec::with_capacity(capacity),
             parent: Vec::with_capacity(capacity),
             cell_label: Vec::with_capacity(capacity),
+            ins_label: Vec::with_capacity(capacity),
             table_key: vec![EMPTY; table],
             table_val: vec![0; table],
             table_bits: MIN_TABLE_BITS,
@@ -384,6 +390,10 @@ impl Dbscan {
                     }
                     if dmax <= eps2_lo {
                         base += other.len as usize;
+                        // Enough for every point: the straddling cells are not needed.
+                        if base >= min_samples {
+                            break;
+                        }
                     } else {
                         straddle[n_straddle] = nc;
                         n_straddle += 1;
@@ -394,11 +404,11 @@ impl Dbscan {
             if base >= min_samples {
                 self.sorted_core[range].fill(true);
                 self.core_count.push(cell.len);
-                self.core_box.push(CoreBox { lo: cell.lo, hi: cell.hi });
+                self.core_box.push(CoreBox { lo: cell.lo, hi: cell.hi, rep: self.sorted_xyz[cell.start as usize] });
                 continue;
             }
             let mut core_count = 0;
-            let mut bx = CoreBox { lo: [f64::INFINITY; 3], hi: [f64::NEG_INFINITY; 3] };
+            let mut bx = CoreBox { lo: [f64::INFINITY; 3], hi: [f64::NEG_INFINITY; 3], rep: [0.0; 3] };
             if base + reach < min_samples {
                 // Sparse: no point of this cell can reach min_samples.
                 self.sorted_core[range].fill(false);
@@ -431,6 +441,9 @@ impl Dbscan {
                 let is_core = count >= min_samples;
                 self.sorted_core[j] = is_core;
                 if is_core {
+                    if core_count == 0 {
+                        bx.rep = p;
+                    }
                     core_count += 1;
                     for k in 0..3 {
                         bx.lo[k] = bx.lo[k].min(p[k]);
@@ -462,7 +475,11 @@ impl Dbscan {
                 if ra == rb {
                     continue;
                 }
-                if self.cells_touch(ci, nc, eps2) {
+                let touch = match self.boxes_touch(ci, nc, eps2) {
+                    Some(t) => t,
+                    None => self.cells_touch(ci, nc, eps2),
+                };
+                if touch {
                     let (lo_r, hi_r) = if ra < rb { (ra, rb) } else { (rb, ra) };
                     self.parent[hi_r as usize] = lo_r;
                     ra = lo_r;
@@ -489,16 +506,27 @@ impl Dbscan {
         // Labels: core points take their cell's cluster; others the nearest core point's, if any
         // lies within eps.
         let (mut n_core, mut n_noise) = (0, 0);
+        // Cells whose points are all core, in input order: sequential writes whatever the
+        // cloud's order, the label read from a per-cell table (insertion order, as `cell_of`).
+        self.ins_label.clear();
+        self.ins_label.resize(ncells, MIXED);
+        for (new, &old) in self.order.iter().enumerate() {
+            if self.core_count[new] == self.cells[new].len {
+                self.ins_label[old as usize] = self.cell_label[new];
+            }
+        }
+        for (i, &c) in self.cell_of[..n].iter().enumerate() {
+            let l = self.ins_label[c as usize];
+            if l != MIXED {
+                labels[i] = l;
+                core[i] = true;
+                n_core += 1;
+            }
+        }
         for ci in 0..ncells {
             let cell = self.cells[ci];
             let range = cell.start as usize..(cell.start + cell.len) as usize;
             if self.core_count[ci] == cell.len {
-                let l = self.cell_label[ci];
-                for &i in &self.sorted[range] {
-                    labels[i as usize] = l;
-                    core[i as usize] = true;
-                }
-                n_core += cell.len as usize;
                 continue;
             }
             for j in range {
@@ -699,17 +727,26 @@ impl Dbscan {
         });
     }
 
-    /// Whether some core point of cell `a` is within eps of some core point of cell `b`.
-    fn cells_touch(&self, a: usize, b: usize, eps2: f64) -> bool {
-        let (ba, bb) = (self.core_box[a], self.core_box[b]);
+    /// Whether the core boxes of cells `a` and `b` (both holding core points) decide if some
+    /// core point of one is within eps of one of the other's: None when they straddle eps.
+    #[inline(always)]
+    fn boxes_touch(&self, a: usize, b: usize, eps2: f64) -> Option<bool> {
+        let (ba, bb) = (&self.core_box[a], &self.core_box[b]);
         let (dmin, dmax) = box_box_d2(&ba.lo, &ba.hi, &bb.lo, &bb.hi);
         if dmin > eps2 * (1.0 + 1e-9) {
-            return false;
+            Some(false)
+        } else if dmax <= eps2 * (1.0 - 1e-9) || dist2(&ba.rep, &bb.rep) <= eps2 {
+            // Every pair of core points is within eps (and both cells hold some), or one is.
+            Some(true)
+        } else {
+            None
         }
-        if dmax <= eps2 * (1.0 - 1e-9) {
-            // Every pair of core points is within eps, and both cells hold some.
-            return true;
-        }
+    }
+
+    /// Whether some core point of cell `a` is within eps of some core point of cell `b`, for
+    /// core boxes that straddle eps ([`Dbscan::boxes_touch`] gave None): point by point.
+    fn cells_touch(&self, a: usize, b: usize, eps2: f64) -> bool {
+        let bb = self.core_box[b];
         let (ca, cb) = (self.cells[a], self.cells[b]);
         let (a_all, b_all) = (self.core_count[a] == ca.len, self.core_count[b] == cb.len);
         for i in ca.start as usize..(ca.start + ca.len) as usize {
@@ -735,14 +772,25 @@ impl Dbscan {
     }
 }
 
+/// max for finite operands: one `maxsd` (`f64::max`'s NaN rule costs a compare and a blend
+/// per call in these box tests, the DBSCAN's hottest lines).
+#[inline(always)]
+fn fmax(a: f64, b: f64) -> f64 {
+    if a > b {
+        a
+    } else {
+        b
+    }
+}
+
 /// (min, max) squared distance between points of box a and box b.
 #[inline(always)]
 fn box_box_d2(alo: &[f64; 3], ahi: &[f64; 3], blo: &[f64; 3], bhi: &[f64; 3]) -> (f64, f64) {
     let (mut dmin, mut dmax) = (0.0, 0.0);
     for k in 0..3 {
-        let gap = (blo[k] - ahi[k]).max(alo[k] - bhi[k]).max(0.0);
+        let gap = fmax(fmax(blo[k] - ahi[k], alo[k] - bhi[k]), 0.0);
         dmin += gap * gap;
-        let far = (bhi[k] - alo[k]).abs().max((ahi[k] - blo[k]).abs());
+        let far = fmax((bhi[k] - alo[k]).abs(), (ahi[k] - blo[k]).abs());
         dmax += far * far;
     }
     (dmin, dmax)
@@ -753,9 +801,9 @@ fn box_box_d2(alo: &[f64; 3], ahi: &[f64; 3], blo: &[f64; 3], bhi: &[f64; 3]) ->
 fn box_d2(p: &[f64; 3], lo: &[f64; 3], hi: &[f64; 3]) -> (f64, f64) {
     let (mut dmin, mut dmax) = (0.0, 0.0);
     for k in 0..3 {
-        let out = (lo[k] - p[k]).max(p[k] - hi[k]).max(0.0);
+        let out = fmax(fmax(lo[k] - p[k], p[k] - hi[k]), 0.0);
         dmin += out * out;
-        let far = (p[k] - lo[k]).abs().max((hi[k] - p[k]).abs());
+        let far = fmax((p[k] - lo[k]).abs(), (hi[k] - p[k]).abs());
         dmax += far * far;
     }
     (dmin, dmax)
@@ -876,6 +924,35 @@ mod tests {
         }
     }
 
+    /// Uniform clouds at about the core density: many small clusters with border points
+    /// between them, in cells that mix core and border points (where a union shortcut through
+    /// a border point would wrongly join two clusters).
+    #[test]
+    fn clouds_at_the_core_density_match_brute_force() {
+        let mut db = Dbscan::new(4000);
+        let eps = 0.01;
+        let mut multi = 0;
+        for seed in 0..200u64 {
+            let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+            let mut r = || {
+                s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                ((s >> 33) as f32) / (1u64 << 31) as f32
+            };
+            let side = 0.09 + 0.04 * r();
+            let pts: Vec<[f32; 3]> = (0..400).map(|_| [r() * side, r() * side, r() * side * 0.3]).collect();
+            let ms = 4 + (seed % 4) as usize;
+            let mut labels = vec![0; pts.len()];
+            let mut core = vec![false; pts.len()];
+            db.run(&pts, eps, ms, &mut labels, &mut core).unwrap();
+            let (rc, rl) = reference(&pts, eps, ms);
+            assert_eq!(core, rc, "core mismatch seed {seed}");
+            assert!(same_partition(&labels, &rl), "partition mismatch seed {seed}");
+            multi += usize::from(rl.iter().max() > Some(&1));
+        }
+        // The case is exercised: most clouds split into several clusters.
+        assert!(multi >= 50, "only {multi} clouds had three or more clusters");
+    }
+
     #[test]
     fn edge_cases() {
         let mut db = Dbscan::new(100);
@@ -970,3 +1047,4 @@ mod tests {
         assert_eq!(l[0], l[1]);
     }
 }
+
