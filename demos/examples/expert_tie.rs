@@ -94,6 +94,13 @@ fn main() {
                 }
                 Ok(None) => break,
                 Err(e) => {
+                    if let Some(sense) = ex.sense() {
+                        let lay = *cell.world.layout();
+                        let f = hitch_sim::scripted::PoleFrame { centre: lay.pole_xy_m, radius_m: lay.pole_radius_m, exit_rad: lay.exit_angle_rad, sense };
+                        let pol = hitch_demos::expert::unwrapped_alpha(&v, &f);
+                        let tail: Vec<String> = pol.iter().rev().take(6).map(|(r, a)| format!("({:.3}, {:.0}°)", r, a.to_degrees())).collect();
+                        eprintln!("  end (ρ, α), tip first: {}", tail.join(" "));
+                    }
                     stop = Some(format!("{e:?}"));
                     break;
                 }
