@@ -15,7 +15,9 @@ fn main() {
         cfg.initial_state = rt_config::InitialStratum::Crossed;
     }
     // SNUGWORLD=1: the snug scenario (hitch_sim::world::snug_config). Expert geometry from env:
-    // WRAP_RHO, WRAP_FROM_DEG, WRAP_TO_DEG, TUCK=rho,deg,rho,deg,rho,deg, LAY=arc,rho, CHORD_DEG.
+    // WRAP_RHO, WRAP_FROM_DEG, WRAP_TO_DEG, TUCK=rho,deg,rho,deg,rho,deg, LAY=arc,rho, CHORD_DEG,
+    // DRESS (m out), DRESS_ROUND_DEG, BACKOUTS, ROPE_MU; PULL=1 runs the pull test (SNUGPULL=1:
+    // `PullTest::snug()`).
     if std::env::var_os("SNUGWORLD").is_some() {
         cfg = hitch_sim::world::snug_config(cfg);
     }
@@ -28,9 +30,13 @@ fn main() {
     if let Some(v) = envf("ROPE_MU") {
         cfg.rope_friction = Some(v);
     }
-    let mut params = ExpertParams::default();
+    // The tie for this world (stiff contact: the snug tie), then the env's overrides.
+    let mut params = ExpertParams::for_sim(&cfg);
     if let Some(v) = envf("DRESS") {
         params.dress_m = v;
+    }
+    if let Some(v) = envf("DRESS_ROUND_DEG") {
+        params.dress_round_rad = v.to_radians();
     }
     if let Some(v) = envf("BACKOUTS") {
         params.back_outs = v as u32;

@@ -39,6 +39,11 @@ pub struct DemoConfig {
     pub max_actions: u32,
     /// Run the pull test after the tie ("holds").
     pub pull_test: bool,
+    /// Which pull test: `PullTest::snug()` (the turn loaded half a turn round, slip judged
+    /// through the nip) for the snug tie of stiff contact, whose standing part hugs the pole
+    /// from the hole (a standing-part grasp would land on the anchored hole leg); the default
+    /// (the standing part where it enters the turn) otherwise.
+    pub pull: hitch_sim::hitch_test::PullTest,
     /// A pick label whose keypoint is farther than this from the expert's pick point is
     /// flagged (and counted).
     pub pick_label_max_m: f64,
@@ -47,9 +52,13 @@ pub struct DemoConfig {
 impl DemoConfig {
     pub fn new(sim: SimConfig, perception: PerceptionConfig) -> DemoConfig {
         DemoConfig {
+            expert: ExpertParams::for_sim(&sim),
+            pull: match sim.rope_contact {
+                rt_config::RopeContact::Stiff => hitch_sim::hitch_test::PullTest::snug(),
+                rt_config::RopeContact::Soft => hitch_sim::hitch_test::PullTest::default(),
+            },
             sim,
             perception,
-            expert: ExpertParams::default(),
             motion: crate::cell::expert_motion(),
             rotation_bins: 9,
             settle_s: 0.5,
@@ -410,7 +419,7 @@ pub fn run_episode(cfg: &DemoConfig, episode: u32, seed: u64, stratum: InitialSt
         let lay = *world.layout();
         let f = hitch_sim::scripted::PoleFrame { centre: lay.pole_xy_m, radius_m: lay.pole_radius_m, exit_rad: lay.exit_angle_rad, sense };
         let mut ex = hitch_sim::scripted::Executor::new([lay.pole_xy_m[0], lay.pole_xy_m[1]], hitch_sim::scripted::ExecParams::default());
-        let rep = hitch_sim::hitch_test::pull_test(&mut world, &mut ex, &f, &hitch_sim::hitch_test::PullTest::default())?;
+        let rep = hitch_sim::hitch_test::pull_test(&mut world, &mut ex, &f, &cfg.pull)?;
         timing.pull_test_s = t0.elapsed().as_secs_f64();
         (Some(rep.holds), rep.reasons)
     } else if cfg.pull_test {
@@ -445,7 +454,8 @@ pub fn run_episode(cfg: &DemoConfig, episode: u32, seed: u64, stratum: InitialSt
             "rotation_bins": cfg.rotation_bins,
             "image": { "width_px": IMAGE_WIDTH_PX, "height_px": IMAGE_HEIGHT_PX, "depth_unit_m": obs.frame.depth_unit_m,
                        "intrinsics": { "fx_px": obs.frame.intrinsics.fx_px, "fy_px": obs.frame.intrinsics.fy_px, "cx_px": obs.frame.intrinsics.cx_px, "cy_px": obs.frame.intrinsics.cy_px } },
-            "scenario": { "rope_diameter_m": sim.rope_diameter_m, "rope_length_m": sim.rope_length_m, "material": format!("{:?}", sim.rope_material).to_lowercase(), "background": format!("{:?}", sim.background).to_lowercase() },
+            "scenario": { "rope_diameter_m": sim.rope_diameter_m, "rope_length_m": sim.rope_length_m, "material": format!("{:?}", sim.rope_material).to_lowercase(), "background": format!("{:?}", sim.background).to_lowercase(),
+                          "rope_contact": format!("{:?}", sim.rope_contact).to_lowercase(), "hole_height_m": sim.hole_height_m, "rope_friction": sim.rope_friction },
             "steps": steps,
         });
         let tmp = d.join("episode.json.tmp");

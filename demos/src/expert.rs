@@ -88,8 +88,10 @@ pub struct ExpertParams {
     /// goes in under the standing part gently) past the end of the wrap.
     pub max_chord_rad: f64,
     pub max_tuck_chord_rad: f64,
-    /// Dress: the end is pulled radially out by this much, m.
+    /// Dress: the end is pulled radially out by this much, m, and on round (wrap sense) by
+    /// `dress_round_rad`.
     pub dress_m: f64,
+    pub dress_round_rad: f64,
     /// Picked point for the end: this far back from the tip, m.
     pub end_back_m: f64,
     /// Least distance of the gripper path (the rope centre under it) from the pole surface.
@@ -125,8 +127,10 @@ impl Default for ExpertParams {
             max_chord_rad: 130f64.to_radians(),
             max_tuck_chord_rad: 50f64.to_radians(),
             // Off: pulling the end out through the nip (straight or twisted) drags the strands
-            // through each other in today's soft rope–rope contact (monitor 0.5–3.9 mm, seeds 7, 9).
+            // through each other in soft rope–rope contact (monitor 0.5–3.9 mm, seeds 7, 9); on
+            // in `snug()`.
             dress_m: 0.0,
+            dress_round_rad: 0.0,
             end_back_m: 0.015,
             clearance_m: 0.008,
             snap_max_m: 0.04,
@@ -139,6 +143,31 @@ impl Default for ExpertParams {
             back_out_rad: 60f64.to_radians(),
             jitter_rho_m: 0.006,
             jitter_alpha_rad: 6f64.to_radians(),
+        }
+    }
+}
+
+impl ExpertParams {
+    /// The tie for stiff rope–rope contact (docs/sim.md, "Expert ties that hold"): the end is
+    /// tucked on past the loaded strand to 480° (not 410°: a nip under the unloaded hole leg
+    /// lets the turn slide round), then dressed, pulled 2 cm out and 45° on round, which draws
+    /// the slack of the turn through the nip before any load. Strands that cannot pass through
+    /// each other are what makes the dress safe; with soft contact it drags them through.
+    pub fn snug() -> ExpertParams {
+        ExpertParams {
+            tuck: [(0.062, 325f64.to_radians()), (0.058, 400f64.to_radians()), (0.056, 480f64.to_radians())],
+            dress_m: 0.02,
+            dress_round_rad: 45f64.to_radians(),
+            ..ExpertParams::default()
+        }
+    }
+
+    /// The tie for the cell `sim` describes: [`ExpertParams::snug`] with stiff rope–rope
+    /// contact, the default otherwise.
+    pub fn for_sim(sim: &rt_config::SimConfig) -> ExpertParams {
+        match sim.rope_contact {
+            rt_config::RopeContact::Stiff => ExpertParams::snug(),
+            rt_config::RopeContact::Soft => ExpertParams::default(),
         }
     }
 }
@@ -408,20 +437,7 @@ impl Expert {
                 let first = route.iter().position(|w| w.1 > a_end + 5f64.to_radians());
                 let Some(first) = first else {
                     // The end is already past the route's last way-point: the route is done.
-                    return match diagram(v) {
-                        Some(d) if d.valid && d.half_hitch => {
-                            self.phase = if self.p.dress_m > 0.0 { Some(Phase::Dress) } else { None };
-                            if self.phase.is_some() {
-                                self.plan(v, keypoints)
-                            } else {
-                                Ok(None)
-                            }
-                        }
-                        _ => {
-                            self.phase = None;
-                            Err(ExpertStop::PhaseFailed { phase, why: "the end is past the route without a half hitch".into() })
-                        }
-                    };
+                    return self.route_done(v, keypoints, phase);
                 };
                 let mut best = None;
                 for (j, w) in route.iter().enumerate().skip(first) {
@@ -434,12 +450,17 @@ impl Expert {
                         best = Some(j);
                     }
                 }
-                let Some(j) = best else { return Err(ExpertStop::NoClearChord(phase)) };
+                let Some(j) = best else {
+                    // Tucked past the hole leg but hugging the pole too closely for another
+                    // chord: the route is done if the half hitch is there.
+                    let tucked = a_end > TAU + 20f64.to_radians() && diagram(v).is_some_and(|d| d.valid && d.half_hitch);
+                    return if tucked { self.route_done(v, keypoints, phase) } else { Err(ExpertStop::NoClearChord(phase)) };
+                };
                 (Phase::Route(j as u16), end_arc, (route[j].0 + jr, route[j].1 + ja))
             }
             Phase::Dress => {
                 let (rho, a) = polar.last().copied().unwrap_or((0.1, 0.0));
-                (phase, end_arc, (rho + self.p.dress_m + jr, a + ja))
+                (phase, end_arc, (rho + self.p.dress_m + jr, a + self.p.dress_round_rad + ja))
             }
             Phase::BackOut => {
                 let (pick, _) = line.at(end_arc);
@@ -456,6 +477,9 @@ impl Expert {
         self.phase = Some(phase);
         let (pick, tangent) = line.at(pick_arc);
         let place_xy = f.xy(target.0, target.1);
+        // A dress starts at the end, which may lie against the pole: its path must only never
+        // come much closer to the pole than where it starts, nor within 2 mm of touching it.
+        let min_d = if phase == Phase::Dress { min_d.min((f.polar([pick[0], pick[1]]).0 - 0.003).max(f.radius_m + r + 0.002)) } else { min_d };
         if chord_distance(&f, [pick[0], pick[1]], place_xy) < min_d {
             return Err(ExpertStop::NoClearChord(phase));
         }
@@ -481,6 +505,24 @@ impl Expert {
             theta_rad: theta,
             place_m: [place_xy[0], place_xy[1], r],
         }))
+    }
+
+    /// The route has ended: on to the dress (when there is one) with a half hitch, else stop.
+    fn route_done(&mut self, v: &RopeView, keypoints: Option<&[[f64; 3]]>, phase: Phase) -> Result<Option<ExpertAction>, ExpertStop> {
+        match diagram(v) {
+            Some(d) if d.valid && d.half_hitch => {
+                self.phase = if self.p.dress_m > 0.0 { Some(Phase::Dress) } else { None };
+                if self.phase.is_some() {
+                    self.plan(v, keypoints)
+                } else {
+                    Ok(None)
+                }
+            }
+            _ => {
+                self.phase = None;
+                Err(ExpertStop::PhaseFailed { phase, why: "the end is past the route without a half hitch".into() })
+            }
+        }
     }
 
     /// After the action ran and the rope settled: did the phase take? Advances, or schedules a

@@ -640,8 +640,10 @@ fn initial_centreline(rope: &RopeParams, lay: &Layout, stratum: InitialStratum, 
         let k_amp = 3.0 * rng.uniform() + 1.0;
         let (f1, f2) = (rng.uniform() * 2.0 + 0.5, rng.uniform() * 3.0 + 1.0);
         let (ph1, ph2) = (rng.uniform() * 6.283, rng.uniform() * 6.283);
-        let loop_len = 0.22 + 0.06 * rng.uniform();
-        let loop_start = 0.35 + 0.25 * rng.uniform();
+        // Loop size and place in proportion to the rope (drawn for a 1 m rope), so that a short
+        // rope has its loop too.
+        let loop_len = (0.22 + 0.06 * rng.uniform()) * rope.length_m.min(1.0);
+        let loop_start = (0.35 + 0.25 * rng.uniform()) * rope.length_m.min(1.0);
         let loop_sign = if rng.uniform() < 0.5 { -1.0 } else { 1.0 };
         let drop_len = 0.06 + 0.06 * rng.uniform(); // arc over which the rope reaches the table
         for i in 1..=n {

@@ -41,6 +41,28 @@ fn rope_settles_from_the_hole_onto_the_table() {
 }
 
 #[test]
+fn a_short_rope_has_a_crossed_initial_state_too() {
+    // The loop is drawn in proportion to the rope: a 0.5 m rope (the snug scenario) crosses
+    // itself once as well (until the seventh session its loop lay past the end: no state).
+    let c = SimConfig { initial_state: InitialStratum::Crossed, ..hitch_sim::world::snug_config(cfg()) };
+    let w = World::new(&c, 2, 0.5).unwrap();
+    let mut cl = Vec::new();
+    w.centreline(&mut cl);
+    let cross = |a: [f64; 3], b: [f64; 3], p: [f64; 3], q: [f64; 3]| {
+        let o = |u: [f64; 3], v: [f64; 3], t: [f64; 3]| (v[0] - u[0]) * (t[1] - u[1]) - (v[1] - u[1]) * (t[0] - u[0]);
+        o(a, b, p) * o(a, b, q) < 0.0 && o(p, q, a) * o(p, q, b) < 0.0
+    };
+    let mut crossings = 0;
+    for i in 0..cl.len() - 1 {
+        for j in i + 2..cl.len() - 1 {
+            crossings += usize::from(cross(cl[i], cl[i + 1], cl[j], cl[j + 1]));
+        }
+    }
+    assert_eq!(crossings, 1, "the settled rope should cross itself once");
+    assert!(w.min_nonadjacent_distance_m() > 0.8 * w.rope().diameter_m, "rope passes through itself");
+}
+
+#[test]
 fn grasp_lifts_a_segment_and_release_drops_it() {
     let mut w = World::new(&cfg(), 3, 0.5).unwrap();
     let k = w.rope().segments * 3 / 4;

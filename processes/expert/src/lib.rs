@@ -78,6 +78,8 @@ fn pixel(kp: &KeypointSetV1, p: [f64; 3]) -> Option<[f64; 2]> {
 
 pub fn run(ctx: &mut Context) -> anyhow::Result<()> {
     let cfg = ctx.config.expert.clone();
+    // The tie follows the cell's rope–rope contact (`ExpertParams::for_sim`).
+    let params = ExpertParams::for_sim(&ctx.config.sim);
     let keypoints = ctx.bus.subscriber::<KeypointSetV1>(services::KEYPOINTS)?;
     let truth = ctx.bus.subscriber::<SimGroundTruthV1>(services::SIM_GROUND_TRUTH)?;
     let status = ctx.bus.subscriber::<ExecutionStatusV1>(services::EXEC_STATUS)?;
@@ -142,7 +144,7 @@ pub fn run(ctx: &mut Context) -> anyhow::Result<()> {
                     stop = Some("ground truth without a usable centreline".into());
                     break true;
                 };
-                let ex = expert.get_or_insert_with(|| Expert::new(ExpertParams::default(), gt.seed));
+                let ex = expert.get_or_insert_with(|| Expert::new(params, gt.seed));
                 if after_action {
                     if let Err(e) = ex.observe(&view) {
                         stop = Some(format!("{e:?}"));
