@@ -452,8 +452,10 @@ impl Expert {
                 }
                 let Some(j) = best else {
                     // Tucked past the hole leg but hugging the pole too closely for another
-                    // chord: the route is done if the half hitch is there.
-                    let tucked = a_end > TAU + 20f64.to_radians() && diagram(v).is_some_and(|d| d.valid && d.half_hitch);
+                    // chord: the route is done if the half hitch is there. Not for a pick
+                    // snapped to a keypoint: the wanted pick may still have a chord
+                    // (`next_action_with` tries it on `NoClearChord`).
+                    let tucked = keypoints.is_none() && a_end > TAU + 20f64.to_radians() && diagram(v).is_some_and(|d| d.valid && d.half_hitch);
                     return if tucked { self.route_done(v, keypoints, phase) } else { Err(ExpertStop::NoClearChord(phase)) };
                 };
                 (Phase::Route(j as u16), end_arc, (route[j].0 + jr, route[j].1 + ja))
