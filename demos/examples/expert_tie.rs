@@ -1,5 +1,6 @@
 //! Runs the action-space expert kinematically on seeds and prints each action and the outcome.
 //! usage: cargo run --release -p hitch_demos --example expert_tie -- FIRST_SEED COUNT [crossed]
+//! (RTDE=1: each seed as `hitch demos` runs it, through the servo and RTDE; EPDIR=D writes them)
 use hitch_demos::cell::{view, KinematicCell};
 use hitch_demos::expert::{diagram, Expert, ExpertParams};
 use hitch_servo::motion::DownPose;
@@ -38,6 +39,12 @@ fn main() {
     if let Some(v) = envf("DRESS_ROUND_DEG") {
         params.dress_round_rad = v.to_radians();
     }
+    if let Some(v) = envf("DRESSES") {
+        params.dresses = v as u32;
+    }
+    if let Some(v) = envf("DRESS_UNTIL_DEG") {
+        params.dress_until_rad = v.to_radians();
+    }
     if let Some(v) = envf("BACKOUTS") {
         params.back_outs = v as u32;
     }
@@ -64,6 +71,37 @@ fn main() {
         params.lay_arc_m = v[0];
         params.lay_rho_m = v[1];
     }
+    // RTDE=1: each seed as `hitch demos` runs it (servo, RTDE, perception, pull test), not
+    // in the kinematic cell.
+    if std::env::var_os("RTDE").is_some() {
+        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+        // SNUGWORLD: configs/sim_snug.toml's [sim] as `hitch demos --config` reads it (the
+        // env's STIFF / ROPE_MU / crossed still apply).
+        let file = if std::env::var_os("SNUGWORLD").is_some() { "configs/sim_snug.toml" } else { "configs/sim.toml" };
+        let full = rt_config::Config::load(&root.join(file)).expect("config");
+        if std::env::var_os("SNUGWORLD").is_some() {
+            cfg = SimConfig { mujoco_plugin_dir: cfg.mujoco_plugin_dir.clone(), initial_state: cfg.initial_state, rope_contact: cfg.rope_contact, solver_iterations: cfg.solver_iterations, rope_friction: cfg.rope_friction, ..full.sim.clone() };
+        }
+        let mut dc = hitch_demos::episode::DemoConfig { expert: params, ..hitch_demos::episode::DemoConfig::new(cfg.clone(), full.perception) };
+        // PULL_ALPHA_DEG: the snug pull's load point round the turn.
+        if let Some(v) = envf("PULL_ALPHA_DEG") {
+            dc.pull.load = hitch_sim::hitch_test::Load::Turn { alpha_rad: v.to_radians() };
+        }
+        let mut ok = 0;
+        for seed in first..first + count {
+            let st = hitch_demos::episode::stratum_of(&cfg, seed);
+            // EPDIR=D: the episode is written to D/seed_N (episode.json, as `hitch demos` writes it).
+            let dir = std::env::var_os("EPDIR").map(|d| std::path::PathBuf::from(d).join(format!("seed_{seed}")));
+            if let Some(d) = &dir {
+                std::fs::create_dir_all(d).expect("EPDIR");
+            }
+            let e = hitch_demos::episode::run_episode(&dc, 0, seed, st, dir.as_deref()).expect("episode");
+            ok += usize::from(e.formed && e.holds == Some(true));
+            println!("seed {seed}: formed {} holds {:?} {:?} actions {} stop {:?} ({:.0} s)", e.formed, e.holds, e.holds_reasons, e.actions, e.stop, e.timing.total_s);
+        }
+        println!("formed and holds {ok}/{count}");
+        return;
+    }
     let model = hitch_sim::robot_model();
     let obs = DownPose::from_iso(&model.fk(&cfg.q_initial_rad));
     let mut formed = 0;
@@ -81,14 +119,20 @@ fn main() {
                     let v = view(&cell.world);
                     let r = ex.observe(&v);
                     let d = diagram(&v);
+                    let end = ex.sense().map(|sense| {
+                        let lay = *cell.world.layout();
+                        let f = hitch_sim::scripted::PoleFrame { centre: lay.pole_xy_m, radius_m: lay.pole_radius_m, exit_rad: lay.exit_angle_rad, sense };
+                        hitch_demos::expert::unwrapped_alpha(&v, &f).last().map(|(r, a)| (*r, a.to_degrees())).unwrap_or_default()
+                    });
                     eprintln!(
-                        "  seed {seed} #{:2} {:5} pick arc {:.2} θ {:+4.0}° held {} min d {:.1} mm | hh {} w {:.2} {:?}",
+                        "  seed {seed} #{:2} {:5} pick arc {:.2} θ {:+4.0}° held {} min d {:.1} mm | end {:.3?} hh {} w {:.2} {:?}",
                         ex.actions,
                         act.phase.name(),
                         act.pick_arc_m,
                         act.theta_rad.to_degrees(),
                         o.held,
                         o.min_segment_distance_m * 1e3,
+                        end,
                         d.as_ref().map(|d| d.half_hitch).unwrap_or(false),
                         d.as_ref().map(|d| d.winding_turns).unwrap_or(f64::NAN),
                         r.as_ref().err()

@@ -92,6 +92,10 @@ pub struct ExpertParams {
     /// `dress_round_rad`.
     pub dress_m: f64,
     pub dress_round_rad: f64,
+    /// Dresses at most (each another `dress_m` out and `dress_round_rad` on), repeated while
+    /// the end lies short of `dress_until_rad` (unwrapped α) after the last one.
+    pub dresses: u32,
+    pub dress_until_rad: f64,
     /// Picked point for the end: this far back from the tip, m.
     pub end_back_m: f64,
     /// Least distance of the gripper path (the rope centre under it) from the pole surface.
@@ -131,6 +135,8 @@ impl Default for ExpertParams {
             // in `snug()`.
             dress_m: 0.0,
             dress_round_rad: 0.0,
+            dresses: 1,
+            dress_until_rad: 0.0,
             end_back_m: 0.015,
             clearance_m: 0.008,
             snap_max_m: 0.04,
@@ -151,13 +157,18 @@ impl ExpertParams {
     /// The tie for stiff rope–rope contact (docs/sim.md, "Expert ties that hold"): the end is
     /// tucked on past the loaded strand to 480° (not 410°: a nip under the unloaded hole leg
     /// lets the turn slide round), then dressed, pulled 2 cm out and 45° on round, which draws
-    /// the slack of the turn through the nip before any load. Strands that cannot pass through
+    /// the slack of the turn through the nip before any load, and again while the end lies short
+    /// of 505° (a route ended early by the pole's clearance). Strands that cannot pass through
     /// each other are what makes the dress safe; with soft contact it drags them through.
     pub fn snug() -> ExpertParams {
         ExpertParams {
             tuck: [(0.062, 325f64.to_radians()), (0.058, 400f64.to_radians()), (0.056, 480f64.to_radians())],
             dress_m: 0.02,
             dress_round_rad: 45f64.to_radians(),
+            // Runs E and E2 (seeds 1–70): every tie whose end lay short of 500° after the
+            // dress slid (6 of 6, 3.4–3.9 cm), 60 of the 64 past 505° held.
+            dresses: 2,
+            dress_until_rad: 505f64.to_radians(),
             ..ExpertParams::default()
         }
     }
@@ -310,13 +321,15 @@ pub struct Expert {
     lay_clipped: bool,
     /// Back-outs done (each followed by a re-tuck with jittered targets).
     backed_out: u32,
+    /// Dresses done.
+    dressed: u32,
     pub actions: u32,
     pub retries: u32,
 }
 
 impl Expert {
     pub fn new(p: ExpertParams, seed: u64) -> Expert {
-        Expert { p, frame: None, phase: Some(Phase::Lay), attempt: 0, rng: SplitMix64::new(seed ^ 0x6578_7065_7274), target: None, picked_arc_m: 0.0, lay_clipped: false, backed_out: 0, actions: 0, retries: 0 }
+        Expert { p, frame: None, phase: Some(Phase::Lay), attempt: 0, rng: SplitMix64::new(seed ^ 0x6578_7065_7274), target: None, picked_arc_m: 0.0, lay_clipped: false, backed_out: 0, dressed: 0, actions: 0, retries: 0 }
     }
 
     /// The wrap sense (+1 counter-clockwise seen from above), once the first action chose it.
@@ -590,7 +603,11 @@ impl Expert {
                 Phase::Lay => Some(Phase::Route(0)),
                 Phase::Route(j) if j as usize + 1 < route_len => Some(Phase::Route(j + 1)),
                 Phase::Route(_) if self.p.dress_m > 0.0 => Some(Phase::Dress),
-                Phase::Route(_) | Phase::Dress => None,
+                Phase::Dress => {
+                    self.dressed += 1;
+                    (self.dressed < self.p.dresses && a_end < self.p.dress_until_rad).then_some(Phase::Dress)
+                }
+                Phase::Route(_) => None,
             };
             Ok(())
         } else if self.attempt < self.p.retries && !matches!(phase, Phase::Dress) && !last_chord_without_nip {
@@ -769,6 +786,61 @@ mod tests {
             assert_eq!(ex2.phase(), Some(Phase::BackOut));
         }
         assert!(matches!(ex2.observe(&past), Err(ExpertStop::PhaseFailed { phase: Phase::BackOut, .. })));
+    }
+
+    /// A half hitch round a 2 cm pole: out of the hole radially, raised (the standing part),
+    /// then one turn spiralling in to pass under it at α = 2π (the nip), and the end on round
+    /// at that radius to `end_deg` (checker/tests/shapes.rs's `wrap`).
+    fn hitched(end_deg: f64) -> RopeView {
+        let (cx, cy, d, r) = (0.7, 0.0, 0.01, 0.02);
+        let (r1, rc) = (r + 4.0 * d, r + 1.5 * d);
+        let mut pol = vec![];
+        let mut seg = |a0: f64, rho0: f64, z0: f64, a1: f64, rho1: f64, z1: f64, n: usize| {
+            for i in 1..=n {
+                let u = i as f64 / n as f64;
+                pol.push((a0 + u * (a1 - a0), rho0 + u * (rho1 - rho0), z0 + u * (z1 - z0)));
+            }
+        };
+        let rho = |a: f64| r1 + (rc - r1) * a / TAU;
+        seg(0.0, r, 1.5 * d, 0.0, r1, 1.5 * d, 8);
+        seg(0.0, r1, 1.5 * d, 0.5, rho(0.5), 0.5 * d, 6);
+        seg(0.5, rho(0.5), 0.5 * d, TAU - 0.6, rho(TAU - 0.6), 0.5 * d, 60);
+        seg(TAU - 0.6, rho(TAU - 0.6), 0.5 * d, TAU, rc, 0.5 * d, 6);
+        let end = end_deg.to_radians();
+        seg(TAU, rc, 0.5 * d, end, rc, 0.5 * d, ((end - TAU) / 0.06).ceil() as usize);
+        let mut cl = vec![[cx + r, cy, 1.5 * d]];
+        cl.extend(pol.iter().map(|&(a, rho, z)| [cx + rho * a.cos(), cy + rho * a.sin(), z]));
+        RopeView { centreline_m: cl, pole_xy_m: [cx, cy], pole_radius_m: r, diameter_m: d, exit_rad: 0.0 }
+    }
+
+    #[test]
+    fn the_end_is_dressed_again_while_it_lies_short_and_at_most_dresses_times() {
+        let p = ExpertParams { dresses: 2, dress_until_rad: 505f64.to_radians(), ..ExpertParams::snug() };
+        assert!(diagram(&hitched(480.0)).is_some_and(|d| d.valid && d.half_hitch), "the test rope is a half hitch");
+        let dressed_once = |end_deg: f64| {
+            let mut ex = Expert::new(p, 3);
+            let _ = ex.frame(&hitched(440.0));
+            ex.phase = Some(Phase::Dress);
+            assert!(ex.observe(&hitched(end_deg)).is_ok());
+            ex
+        };
+        // Short of 505° after the first dress: a second one, planned from where the end lies.
+        let mut ex = dressed_once(480.0);
+        assert_eq!(ex.phase(), Some(Phase::Dress));
+        let a = ex.next_action(&hitched(480.0)).unwrap().unwrap();
+        assert_eq!(a.phase, Phase::Dress);
+        // After the second, done wherever the end lies (two at most).
+        assert!(ex.observe(&hitched(490.0)).is_ok());
+        assert_eq!(ex.phase(), None);
+        assert!(ex.next_action(&hitched(490.0)).unwrap().is_none());
+        // Past 505° after the first: done.
+        assert_eq!(dressed_once(520.0).phase(), None);
+        // One dress allowed: done even when short.
+        let mut one = Expert::new(ExpertParams { dresses: 1, ..p }, 3);
+        let _ = one.frame(&hitched(440.0));
+        one.phase = Some(Phase::Dress);
+        assert!(one.observe(&hitched(480.0)).is_ok());
+        assert_eq!(one.phase(), None);
     }
 
     #[test]

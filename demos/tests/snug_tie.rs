@@ -16,16 +16,22 @@ fn snug_config() -> DemoConfig {
     DemoConfig::new(sim, cfg.perception.clone())
 }
 
+/// Seed 8's route ends early (437°: no clear chord), so its end still lies short after the
+/// first dress (488°); with one dress that tie slid 3.9 cm through the nip (run E), with the
+/// second it holds.
 #[test]
 fn the_snug_expert_tie_holds() {
     let cfg = snug_config();
-    assert!(cfg.expert.dress_m > 0.0, "stiff contact picks the snug tie");
+    assert!(cfg.expert.dress_m > 0.0 && cfg.expert.dresses == 2, "stiff contact picks the snug tie");
     let dir = tempfile::tempdir().unwrap();
-    let m = generate(&cfg, 1, 3, dir.path(), 1, &|_, _, _| {}).unwrap();
+    let m = generate(&cfg, 1, 8, dir.path(), 1, &|_, _, _| {}).unwrap();
     assert!(m.errors.is_empty(), "{:?}", m.errors);
     let e = &m.episodes[0];
-    assert!(e.formed, "seed 3: {:?}", e.stop);
-    assert_eq!(e.holds, Some(true), "seed 3: {:?}", e.holds_reasons);
+    assert!(e.formed, "seed 8: {:?}", e.stop);
+    let ep: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.path().join(&e.dir).join("episode.json")).unwrap()).unwrap();
+    let dresses = ep["steps"].as_array().unwrap().iter().filter(|s| s["action"]["phase"] == "dress").count();
+    assert_eq!(dresses, 2, "seed 8 is dressed twice");
+    assert_eq!(e.holds, Some(true), "seed 8: {:?}", e.holds_reasons);
 }
 
 /// Negative control: the tie tucked only under the hole leg, undressed, in the same world.
