@@ -75,13 +75,22 @@ fn main() {
     // in the kinematic cell.
     if std::env::var_os("RTDE").is_some() {
         let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
-        // SNUGWORLD: configs/sim_snug.toml's [sim] as `hitch demos --config` reads it (the
-        // env's STIFF / ROPE_MU / crossed still apply).
+        // [sim] and [perception] of configs/sim_snug.toml (SNUGWORLD) or configs/sim.toml, as
+        // `hitch demos --config` reads them; `crossed`, STIFF and ROPE_MU still apply, and the
+        // expert's env (TUCK, DRESS, …) as above.
         let file = if std::env::var_os("SNUGWORLD").is_some() { "configs/sim_snug.toml" } else { "configs/sim.toml" };
         let full = rt_config::Config::load(&root.join(file)).expect("config");
-        if std::env::var_os("SNUGWORLD").is_some() {
-            cfg = SimConfig { mujoco_plugin_dir: cfg.mujoco_plugin_dir.clone(), initial_state: cfg.initial_state, rope_contact: cfg.rope_contact, solver_iterations: cfg.solver_iterations, rope_friction: cfg.rope_friction, ..full.sim.clone() };
+        let mut sim = SimConfig { mujoco_plugin_dir: cfg.mujoco_plugin_dir.clone(), ..full.sim.clone() };
+        if a.get(3).map(String::as_str) == Some("crossed") {
+            sim.initial_state = rt_config::InitialStratum::Crossed;
         }
+        if std::env::var_os("STIFF").is_some() {
+            (sim.rope_contact, sim.solver_iterations) = (cfg.rope_contact, cfg.solver_iterations);
+        }
+        if std::env::var_os("ROPE_MU").is_some() {
+            sim.rope_friction = cfg.rope_friction;
+        }
+        cfg = sim;
         let mut dc = hitch_demos::episode::DemoConfig { expert: params, ..hitch_demos::episode::DemoConfig::new(cfg.clone(), full.perception) };
         // PULL_ALPHA_DEG: the snug pull's load point round the turn.
         if let Some(v) = envf("PULL_ALPHA_DEG") {

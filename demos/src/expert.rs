@@ -93,7 +93,8 @@ pub struct ExpertParams {
     pub dress_m: f64,
     pub dress_round_rad: f64,
     /// Dresses at most (each another `dress_m` out and `dress_round_rad` on), repeated while
-    /// the end lies short of `dress_until_rad` (unwrapped α) after the last one.
+    /// the end lies short of `dress_until_rad` (unwrapped α) after the last one. Whether there
+    /// is a dress at all is `dress_m > 0`: 0 and 1 both mean one.
     pub dresses: u32,
     pub dress_until_rad: f64,
     /// Picked point for the end: this far back from the tip, m.
@@ -157,8 +158,8 @@ impl ExpertParams {
     /// The tie for stiff rope–rope contact (docs/sim.md, "Expert ties that hold"): the end is
     /// tucked on past the loaded strand to 480° (not 410°: a nip under the unloaded hole leg
     /// lets the turn slide round), then dressed, pulled 2 cm out and 45° on round, which draws
-    /// the slack of the turn through the nip before any load, and again while the end lies short
-    /// of 505° (a route ended early by the pole's clearance). Strands that cannot pass through
+    /// the slack of the turn through the nip before any load, and once more when the end still
+    /// lies short of 505° (a route ended early by the pole's clearance). Strands that cannot pass through
     /// each other are what makes the dress safe; with soft contact it drags them through.
     pub fn snug() -> ExpertParams {
         ExpertParams {
