@@ -167,7 +167,7 @@ impl ExpertParams {
             dress_m: 0.02,
             dress_round_rad: 45f64.to_radians(),
             // Runs E and E2 (seeds 1–70): every tie whose end lay short of 500° after the
-            // dress slid (6 of 6, 3.4–3.9 cm), 60 of the 64 past 505° held.
+            // dress slid (6 of 6, 2.5–3.9 cm through the nip), 60 of the 64 past 505° held.
             dresses: 2,
             dress_until_rad: 505f64.to_radians(),
             ..ExpertParams::default()
