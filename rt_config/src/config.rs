@@ -365,9 +365,28 @@ pub struct ServoConfig {
     /// m. Low (a few mm: the rope drags) lets a transport pass under a suspended strand.
     #[serde(default = "default_lift_m")]
     pub lift_m: f64,
+    /// What clocks the loop (see [`ServoClock`]).
+    #[serde(default)]
+    pub clock: ServoClock,
     #[serde(default)]
     pub rt: RtConfig,
     pub restart: Option<RestartPolicy>,
+}
+
+/// What starts each servo cycle.
+#[derive(Debug, Clone, Copy, Default, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "kebab-case")]
+pub enum ServoClock {
+    /// The controller's next state package (its 500 Hz RTDE output), as the UR ROS driver
+    /// runs: one command per controller cycle, the motion advancing one period per package.
+    /// A controller that runs late (the simulated cell on a loaded host) slows the loop with
+    /// it, so the arm keeps the planned timing in the controller's own time. Waits at most
+    /// `rtde_timeout_ms` in all before the link counts as lost, as with `timer`.
+    #[default]
+    Controller,
+    /// An absolute-deadline timer at `rate_hz` (`clock_nanosleep(TIMER_ABSTIME)`), whatever
+    /// the controller does: a late controller sees the targets of the cycles it missed at once.
+    Timer,
 }
 
 fn default_lift_m() -> f64 {
@@ -459,6 +478,7 @@ impl Default for ServoConfig {
             tcp_offset_m: default_tcp_offset_m(),
             spin_us: 0,
             lift_m: default_lift_m(),
+            clock: ServoClock::default(),
             rt: RtConfig::default(),
             restart: None,
         }
@@ -514,6 +534,10 @@ pub struct SimConfig {
     pub enabled: bool,
     /// Pace sim time to the wall clock (2 ms per controller cycle); false = as fast as possible.
     pub realtime: bool,
+    /// With `realtime`: sim seconds per wall second, ≤ 1 (0.5: a 2 ms cycle every 4 ms). A cell
+    /// slower than the wall clock, as a loaded host makes it, on purpose (tests of the servo's
+    /// controller clock).
+    pub realtime_factor: f64,
     pub seed: u64,
     /// Address the RTDE, dashboard and script servers bind to (a UR controller's ports).
     pub bind_ip: String,
@@ -557,6 +581,7 @@ impl Default for SimConfig {
         SimConfig {
             enabled: false,
             realtime: true,
+            realtime_factor: 1.0,
             seed: 1,
             bind_ip: "127.0.0.1".into(),
             rtde_port: 30004,
@@ -757,6 +782,7 @@ impl Config {
         pos("sim.rope_diameter_m", sim.rope_diameter_m, 0.004, 0.03)?;
         pos("sim.rope_length_m", sim.rope_length_m, 0.2, 3.0)?;
         in_range("sim.rope_segments", sim.rope_segments as u64, 10, 200)?;
+        pos("sim.realtime_factor", sim.realtime_factor, 0.05, 1.0)?;
         in_range("sim.solver_iterations", sim.solver_iterations as u64, 5, 1000)?;
         if sim.rope_contact == RopeContact::Stiff && sim.solver_iterations < 100 {
             return err(
@@ -922,6 +948,10 @@ rate_hz = 500
         assert_eq!(parse(&sim("rope_contact = \"stiff\"")).unwrap_err().key(), Some("sim.solver_iterations"));
         assert_eq!(parse(&sim("solver_iterations = 2")).unwrap_err().key(), Some("sim.solver_iterations"));
         assert_eq!(parse(&sim("rope_friction = -1.0")).unwrap_err().key(), Some("sim.rope_friction"));
+        assert_eq!(parse(&sim("realtime_factor = 0.5")).unwrap().sim.realtime_factor, 0.5);
+        for bad in ["realtime_factor = 2.0", "realtime_factor = 0.0", "realtime_factor = nan"] {
+            assert_eq!(parse(&sim(bad)).unwrap_err().key(), Some("sim.realtime_factor"), "{bad}");
+        }
         assert!(parse(&sim("rope_contact = \"glue\"")).is_err());
     }
 

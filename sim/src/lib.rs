@@ -134,7 +134,8 @@ pub fn run(ctx: &mut Context) -> anyhow::Result<()> {
     let mut gt_pub = ctx.bus.publisher::<SimGroundTruthV1>(services::SIM_GROUND_TRUTH)?;
     let mut centreline: Vec<[f64; 3]> = Vec::with_capacity(SIM_CENTRELINE_CAP);
     let mut cycle: u64 = 0;
-    let mut timer = if sim.realtime { Some(PeriodicTimer::new(CYCLE_NS)?) } else { None };
+    // `realtime_factor` < 1: each 2 ms cycle takes longer on the wall clock.
+    let mut timer = if sim.realtime { Some(PeriodicTimer::new((CYCLE_NS as f64 / sim.realtime_factor).round() as u64)?) } else { None };
     let mut flush = ctx.flush_schedule();
     let h_cycle = ctx.hist.stage("controller_cycle")?;
     let h_late = ctx.hist.stage("cycle_lateness")?;

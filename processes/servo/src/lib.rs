@@ -278,17 +278,50 @@ fn run_robot(
     let mut phase = ExecPhase::Idle;
     let mut missed_total = 0u64;
     let mut cycle = 0u64;
+    let period_ns = 1_000_000_000 / cfg.rate_hz as u64;
+    // `clock = "controller"`: how long one cycle waits for the next state package before it
+    // runs without one (heartbeats, actions and the stale check go on; the motion holds).
+    let package_wait = std::time::Duration::from_nanos(5 * period_ns);
+    let mut prev_woke_ns = 0u64;
+    let mut last_cmd = Command::hold(false);
     heartbeat.set(HealthState::Starting, "connecting to the controller");
 
     while !shutdown_requested() {
-        let tick = match timer.wait() {
-            Ok(t) => t,
-            Err(TimerError::Interrupted) => continue,
-            Err(e) => return Err(e.into()),
+        // The cycle starts on the controller's next state package (`clock = "controller"`,
+        // linked) or on the timer (`timer`, or no link yet). `advance`: the motion may take
+        // its next step this cycle.
+        let mut wait_failed = false;
+        let (woke_ns, advance) = match link.as_mut() {
+            Some(l) if cfg.clock == rt_config::ServoClock::Controller => {
+                let fresh = match next_package(l, package_wait) {
+                    Ok(f) => f,
+                    Err(_) => {
+                        wait_failed = true;
+                        false
+                    }
+                };
+                let now = monotonic_ns();
+                if fresh && prev_woke_ns != 0 {
+                    hist.record(st_period, (now - prev_woke_ns).abs_diff(period_ns));
+                }
+                if fresh {
+                    prev_woke_ns = now;
+                }
+                (now, fresh)
+            }
+            _ => {
+                let tick = match timer.wait() {
+                    Ok(t) => t,
+                    Err(TimerError::Interrupted) => continue,
+                    Err(e) => return Err(e.into()),
+                };
+                hist.record(st_period, tick.late_ns);
+                missed_total += tick.missed;
+                prev_woke_ns = 0;
+                (tick.woke_ns, true)
+            }
         };
         cycle += 1;
-        hist.record(st_period, tick.late_ns);
-        missed_total += tick.missed;
         let now = monotonic_ns();
         while let Some(h) = hb_sub.receive()? {
             let id = h.header.source as usize;
@@ -313,8 +346,8 @@ fn run_robot(
                 }
             }
         }
-        let mut lost = false;
-        if let Some(l) = link.as_mut() {
+        let mut lost = wait_failed;
+        if let Some(l) = link.as_mut().filter(|_| !wait_failed) {
             match l.poll() {
                 Ok(_) if monotonic_ns().saturating_sub(l.state.t_received_ns) > stale_ns && l.state.t_received_ns != 0 => lost = true,
                 // The controller stopped our program (its watchdog, a dashboard stop): upload
@@ -399,6 +432,9 @@ fn run_robot(
                         mode = Mode::Stopping { why: ExecReason::HeartbeatTimeout };
                         phase = ExecPhase::Stopping;
                         Command::stop(st.gripper_closed(), 10.0)
+                    } else if !advance {
+                        // No package this cycle: the controller has not moved on, nor do we.
+                        last_cmd
                     } else {
                         match exec.step(&model, dt_s) {
                             Ok(Some(c)) => {
@@ -432,6 +468,7 @@ fn run_robot(
                     Command::stop(st.gripper_closed(), 10.0)
                 }
             };
+            last_cmd = cmd;
             if l.send(&cmd).is_err() {
                 heartbeat.errors += 1;
             }
@@ -460,7 +497,7 @@ fn run_robot(
         }
         heartbeat.errors = heartbeat.errors.max(missed_total);
         let _ = heartbeat.tick(now);
-        hist.record(st_cycle, monotonic_ns() - tick.woke_ns);
+        hist.record(st_cycle, monotonic_ns().saturating_sub(woke_ns));
         if flush.due(now) {
             hist.hand_over();
         }
@@ -486,4 +523,22 @@ fn run_robot(
     let _ = heartbeat.send_now();
     hist.finish()?;
     Ok(())
+}
+
+/// Waits for the controller's next state package (at most `wait`) and takes the newest the
+/// socket holds. `Ok(false)`: none came in time (the caller's stale check decides when that
+/// is a lost link).
+fn next_package(l: &mut robot::RobotLink, wait: std::time::Duration) -> Result<bool, robot::LinkError> {
+    if l.poll()? {
+        return Ok(true);
+    }
+    match l.wait_state(wait) {
+        Ok(()) => {
+            // Anything queued behind it: the newest counts (a backlog is never replayed).
+            l.poll()?;
+            Ok(true)
+        }
+        Err(robot::LinkError::Rtde(hitch_rtde::client::ClientError::Timeout(_))) => Ok(false),
+        Err(e) => Err(e),
+    }
 }
