@@ -179,6 +179,9 @@ pub struct EpisodeSummary {
     pub formed: bool,
     pub holds: Option<bool>,
     pub holds_reasons: Vec<String>,
+    /// Rope drawn through the nip under the pull (the tail's length before minus after
+    /// loading), m; None without a pull test or a tail to measure.
+    pub pull_slip_m: Option<f64>,
     pub stop: Option<String>,
     pub flagged_picks: u32,
     pub max_pick_keypoint_distance_m: Option<f64>,
@@ -413,19 +416,21 @@ pub fn run_episode(cfg: &DemoConfig, episode: u32, seed: u64, stratum: InitialSt
     let min_d = cell.min_segment_distance_m;
     let sense = expert.sense().unwrap_or(1.0);
     let mut world = cell.finish();
+    // The pole as laid out for this seed (jittered): ground truth for analysis.
+    let pole = *world.layout();
     let formed = diagram(&crate::cell::view(&world)).is_some_and(|d| d.valid && d.half_hitch);
-    let (holds, reasons) = if cfg.pull_test && formed {
+    let (holds, reasons, pull_slip_m) = if cfg.pull_test && formed {
         let t0 = Instant::now();
         let lay = *world.layout();
         let f = hitch_sim::scripted::PoleFrame { centre: lay.pole_xy_m, radius_m: lay.pole_radius_m, exit_rad: lay.exit_angle_rad, sense };
         let mut ex = hitch_sim::scripted::Executor::new([lay.pole_xy_m[0], lay.pole_xy_m[1]], hitch_sim::scripted::ExecParams::default());
         let rep = hitch_sim::hitch_test::pull_test(&mut world, &mut ex, &f, &cfg.pull)?;
         timing.pull_test_s = t0.elapsed().as_secs_f64();
-        (Some(rep.holds), rep.reasons)
+        (Some(rep.holds), rep.reasons, rep.tail_slip_m)
     } else if cfg.pull_test {
-        (Some(false), vec!["not formed".to_string()])
+        (Some(false), vec!["not formed".to_string()], None)
     } else {
-        (None, vec![])
+        (None, vec![], None)
     };
     timing.total_s = t_start.elapsed().as_secs_f64();
     timing.other_s = (timing.total_s - timing.physics_s - timing.render_s - timing.perception_s - timing.pull_test_s - timing.writing_s).max(0.0);
@@ -439,6 +444,7 @@ pub fn run_episode(cfg: &DemoConfig, episode: u32, seed: u64, stratum: InitialSt
         formed,
         holds,
         holds_reasons: reasons,
+        pull_slip_m,
         stop,
         flagged_picks: flagged,
         max_pick_keypoint_distance_m: max_pick_d,
@@ -455,7 +461,8 @@ pub fn run_episode(cfg: &DemoConfig, episode: u32, seed: u64, stratum: InitialSt
             "image": { "width_px": IMAGE_WIDTH_PX, "height_px": IMAGE_HEIGHT_PX, "depth_unit_m": obs.frame.depth_unit_m,
                        "intrinsics": { "fx_px": obs.frame.intrinsics.fx_px, "fy_px": obs.frame.intrinsics.fy_px, "cx_px": obs.frame.intrinsics.cx_px, "cy_px": obs.frame.intrinsics.cy_px } },
             "scenario": { "rope_diameter_m": sim.rope_diameter_m, "rope_length_m": sim.rope_length_m, "material": format!("{:?}", sim.rope_material).to_lowercase(), "background": format!("{:?}", sim.background).to_lowercase(),
-                          "rope_contact": format!("{:?}", sim.rope_contact).to_lowercase(), "hole_height_m": sim.hole_height_m, "rope_friction": sim.rope_friction },
+                          "rope_contact": format!("{:?}", sim.rope_contact).to_lowercase(), "hole_height_m": sim.hole_height_m, "rope_friction": sim.rope_friction,
+                          "pole": { "xy_m": pole.pole_xy_m, "radius_m": pole.pole_radius_m, "exit_rad": pole.exit_angle_rad, "wrap_sense": sense } },
             "steps": steps,
         });
         let tmp = d.join("episode.json.tmp");

@@ -97,6 +97,9 @@ pub struct ExpertParams {
     /// is a dress at all is `dress_m > 0`: 0 and 1 both mean one.
     pub dresses: u32,
     pub dress_until_rad: f64,
+    /// Re-tucks when a dress draws the end back out of the nip: the route resumes from where
+    /// the end lies (its first way-point past the end), then the dress again.
+    pub re_tucks: u32,
     /// Picked point for the end: this far back from the tip, m.
     pub end_back_m: f64,
     /// Least distance of the gripper path (the rope centre under it) from the pole surface.
@@ -138,6 +141,7 @@ impl Default for ExpertParams {
             dress_round_rad: 0.0,
             dresses: 1,
             dress_until_rad: 0.0,
+            re_tucks: 1,
             end_back_m: 0.015,
             clearance_m: 0.008,
             snap_max_m: 0.04,
@@ -322,15 +326,16 @@ pub struct Expert {
     lay_clipped: bool,
     /// Back-outs done (each followed by a re-tuck with jittered targets).
     backed_out: u32,
-    /// Dresses done.
+    /// Dresses done, and re-tucks after a dress that lost the nip.
     dressed: u32,
+    re_tucked: u32,
     pub actions: u32,
     pub retries: u32,
 }
 
 impl Expert {
     pub fn new(p: ExpertParams, seed: u64) -> Expert {
-        Expert { p, frame: None, phase: Some(Phase::Lay), attempt: 0, rng: SplitMix64::new(seed ^ 0x6578_7065_7274), target: None, picked_arc_m: 0.0, lay_clipped: false, backed_out: 0, dressed: 0, actions: 0, retries: 0 }
+        Expert { p, frame: None, phase: Some(Phase::Lay), attempt: 0, rng: SplitMix64::new(seed ^ 0x6578_7065_7274), target: None, picked_arc_m: 0.0, lay_clipped: false, backed_out: 0, dressed: 0, re_tucked: 0, actions: 0, retries: 0 }
     }
 
     /// The wrap sense (+1 counter-clockwise seen from above), once the first action chose it.
@@ -597,6 +602,14 @@ impl Expert {
             self.phase = Some(Phase::BackOut);
             return Ok(());
         }
+        if !ok && phase == Phase::Dress && self.re_tucked < self.p.re_tucks {
+            // The dress drew the end back out of the nip (seen in real time, not in the
+            // lock-stepped demos): tuck it again from where it lies, never dress it further out.
+            self.re_tucked += 1;
+            self.retries += 1;
+            self.phase = Some(Phase::Route(0));
+            return Ok(());
+        }
         if ok {
             self.attempt = 0;
             self.phase = match phase {
@@ -842,6 +855,37 @@ mod tests {
         one.phase = Some(Phase::Dress);
         assert!(one.observe(&hitched(480.0)).is_ok());
         assert_eq!(one.phase(), None);
+    }
+
+    #[test]
+    fn a_dress_that_loses_the_nip_is_tucked_again_once_then_given_up() {
+        let p = ExpertParams::snug();
+        let mut ex = Expert::new(p, 3);
+        let _ = ex.frame(&hitched(440.0));
+        ex.phase = Some(Phase::Dress);
+        // The end came back out from under the standing part: no crossing at all.
+        let out = wound(430.0, 0.07);
+        assert!(diagram(&out).is_some_and(|d| !d.half_hitch), "the test rope has no nip");
+        assert!(ex.observe(&out).is_ok(), "a re-tuck, not a give-up");
+        assert!(matches!(ex.phase(), Some(Phase::Route(_))));
+        // The route resumes past where the end lies, on a chord that clears the pole.
+        let f = ex.frame(&out);
+        let a = ex.next_action(&out).unwrap().unwrap();
+        assert!(matches!(a.phase, Phase::Route(_)), "{:?}", a.phase);
+        let (_, alpha) = f.polar([a.place_m[0], a.place_m[1]]);
+        let end = unwrapped_alpha(&out, &f).last().unwrap().1;
+        let placed = end + wrap_pi(alpha - end);
+        assert!(placed > end, "placed on round: α {:.0}° from {:.0}°", placed.to_degrees(), end.to_degrees());
+        assert!(chord_distance(&f, [a.pick_m[0], a.pick_m[1]], [a.place_m[0], a.place_m[1]]) >= f.radius_m + 0.005 + p.clearance_m);
+        assert_eq!(ex.retries, 1);
+        // A second dress that loses it: given up (re_tucks = 1).
+        ex.phase = Some(Phase::Dress);
+        assert!(matches!(ex.observe(&out), Err(ExpertStop::PhaseFailed { phase: Phase::Dress, .. })));
+        // None allowed: the first loss is final.
+        let mut none = Expert::new(ExpertParams { re_tucks: 0, ..p }, 3);
+        let _ = none.frame(&hitched(440.0));
+        none.phase = Some(Phase::Dress);
+        assert!(matches!(none.observe(&out), Err(ExpertStop::PhaseFailed { phase: Phase::Dress, .. })));
     }
 
     #[test]
