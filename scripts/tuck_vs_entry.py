@@ -44,7 +44,9 @@ def polar(c, pole):
         exit_rad, sense = math.atan2(u[1], u[0]), None
     d = c[:, :2] - centre
     rho = np.linalg.norm(d, axis=1)
-    alpha = np.unwrap(np.arctan2(d[:, 1], d[:, 0]) - exit_rad)
+    # From the first vertex's angle wrapped into (−π, π] (the hole exit, α ≈ 0), unwrapped on.
+    raw = np.arctan2(d[:, 1], d[:, 0]) - exit_rad
+    alpha = np.unwrap(np.angle(np.exp(1j * raw)))
     if sense is None:
         sense = np.sign(alpha[-1] - alpha[0]) or 1.0
     return rho, np.degrees(alpha * sense)
