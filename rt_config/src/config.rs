@@ -380,8 +380,10 @@ pub enum ServoClock {
     /// The controller's next state package (its 500 Hz RTDE output), as the UR ROS driver
     /// runs: one command per controller cycle, the motion advancing one period per package.
     /// A controller that runs late (the simulated cell on a loaded host) slows the loop with
-    /// it, so the arm keeps the planned timing in the controller's own time. Waits at most
-    /// `rtde_timeout_ms` in all before the link counts as lost, as with `timer`.
+    /// it, so the arm keeps the planned timing in the controller's own time (packages the
+    /// loop itself missed are counted and stretch the motion by a period each). Waits at most
+    /// `rtde_timeout_ms` in all before the link counts as lost, as with `timer`. Needs
+    /// `rate_hz = 500` (the e-Series output rate).
     #[default]
     Controller,
     /// An absolute-deadline timer at `rate_hz` (`clock_nanosleep(TIMER_ABSTIME)`), whatever
@@ -735,6 +737,10 @@ impl Config {
         in_range("servo.rtde_timeout_ms", s.rtde_timeout_ms, 10, 5_000)?;
         in_range("servo.max_observation_age_ms", s.max_observation_age_ms, 1, 60_000)?;
         in_range("servo.status_period_ms", s.status_period_ms, 2, 10_000)?;
+        if s.clock == ServoClock::Controller && s.rate_hz != 500 {
+            // The package stream is the e-Series RTDE output at 500 Hz: each package is one period.
+            return err("servo.rate_hz", format!("{} with clock = \"controller\": the controller's packages come at 500 Hz", s.rate_hz));
+        }
         if s.spin_us * 4 * s.rate_hz as u64 > 1_000_000 {
             return err("servo.spin_us", format!("{} µs is more than a quarter of the {} Hz period", s.spin_us, s.rate_hz));
         }
@@ -935,6 +941,8 @@ rate_hz = 500
         let bad = GOOD.replace("rate_hz = 500", "rate_hz = 500\nspin_us = 600");
         assert_eq!(parse(&bad).unwrap_err().key(), Some("servo.spin_us"));
         assert!(parse(&GOOD.replace("rate_hz = 500", "rate_hz = 500\nspin_us = 500")).is_ok());
+        assert_eq!(parse(&GOOD.replace("rate_hz = 500", "rate_hz = 125")).unwrap_err().key(), Some("servo.rate_hz"));
+        assert!(parse(&GOOD.replace("rate_hz = 500", "rate_hz = 125\nclock = \"timer\"")).is_ok());
         let bad = format!("{GOOD}\n[servo.rt]\npriority = 120\n").replace("[servo]\nrate_hz = 500\n", "");
         assert_eq!(parse(&bad).unwrap_err().key(), Some("servo.rt.priority"));
     }

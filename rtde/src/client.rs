@@ -194,6 +194,9 @@ impl RtdeClient {
                         Err(e) if matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut) => {
                             return Err(ClientError::Timeout(timeout))
                         }
+                        // A signal (SIGTERM for a controlled shutdown) while blocked: the link is
+                        // fine; wait on until the deadline.
+                        Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
                         Err(e) => return Err(e.into()),
                     }
                 }

@@ -77,6 +77,24 @@ robot_host = "none"
     path
 }
 
+/// A process set of the simulated cell (at `host`, no camera, uncrossed) and the servo driving
+/// it, capture, perception and inference off; `sim` and `servo` are further keys of those
+/// tables (one per line).
+pub fn sim_servo_config(dir: &Path, bus: &BusConfig, host: &str, sim: &str, servo: &str) -> PathBuf {
+    let extra = format!(
+        "\n[perception]\nenabled = false\n\n[sim]\nenabled = true\nbind_ip = \"{host}\"\ncamera_rate_hz = 0.0\ninitial_state = \"uncrossed\"\nmujoco_plugin_dir = \"{}\"\n{sim}\n",
+        concat!(env!("CARGO_MANIFEST_DIR"), "/../.native/mujoco_plugin")
+    );
+    let cfg = write_config(dir, bus, &dir.join("rec"), 15.0, &extra);
+    let text = std::fs::read_to_string(&cfg)
+        .expect("config")
+        .replace("[capture]\n", "[capture]\nenabled = false\n")
+        .replace("[inference]\n", "[inference]\nenabled = false\n")
+        .replace("robot_host = \"none\"", &format!("robot_host = \"{host}\"\n{servo}"));
+    std::fs::write(&cfg, text).expect("write config");
+    cfg
+}
+
 /// `hitch up` on `config` with run directory `run_dir`, output to `run_dir/../up.log`.
 pub fn launch(config: &Path, run_dir: &Path) -> Child {
     let log = std::fs::File::create(run_dir.with_extension("log")).expect("log file");

@@ -8,7 +8,7 @@
 
 use hitch_bus::testing::TestDomain;
 use hitch_bus::Bus;
-use hitch_tests::{bin, launch, logs, terminate, write_config};
+use hitch_tests::{bin, launch, logs, sim_servo_config, terminate};
 use shared_types::{services, ExecOutcome, ExecutionStatusV1, ProcessId, SimGroundTruthV1};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
@@ -28,18 +28,9 @@ impl Drop for Guard {
 fn motion_sim_s(name: &str, host: &str, factor: f64, clock: &str) -> f64 {
     let domain = TestDomain::new(name);
     let tmp = tempfile::tempdir().unwrap();
-    let extra = format!(
-        "\n[perception]\nenabled = false\n\n[sim]\nenabled = true\nbind_ip = \"{host}\"\nrealtime_factor = {factor}\ncamera_rate_hz = 0.0\ninitial_state = \"uncrossed\"\nmujoco_plugin_dir = \"{}\"\n",
-        concat!(env!("CARGO_MANIFEST_DIR"), "/../.native/mujoco_plugin")
-    );
-    let cfg = write_config(tmp.path(), &domain.cfg, &tmp.path().join("rec"), 15.0, &extra);
-    let text = std::fs::read_to_string(&cfg)
-        .unwrap()
-        .replace("[capture]\n", "[capture]\nenabled = false\n")
-        .replace("[inference]\n", "[inference]\nenabled = false\n")
-        // A half-speed controller sends a package every 4 ms; the shared VM adds its stalls.
-        .replace("robot_host = \"none\"", &format!("robot_host = \"{host}\"\nclock = \"{clock}\"\nrtde_timeout_ms = 500\nheartbeat_timeout_ms = 1000"));
-    std::fs::write(&cfg, text).unwrap();
+    // A half-speed controller sends a package every 4 ms; the shared VM adds its stalls.
+    let servo = format!("clock = \"{clock}\"\nrtde_timeout_ms = 500\nheartbeat_timeout_ms = 1000");
+    let cfg = sim_servo_config(tmp.path(), &domain.cfg, host, &format!("realtime_factor = {factor}"), &servo);
     let run_dir = tmp.path().join("run");
     let tap = Bus::open(&domain.cfg, &format!("{name}-tap"), ProcessId::Tool).unwrap();
     let gt = tap.subscriber::<SimGroundTruthV1>(services::SIM_GROUND_TRUTH).unwrap();

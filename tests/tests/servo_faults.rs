@@ -5,7 +5,7 @@
 
 use hitch_bus::testing::TestDomain;
 use hitch_bus::Bus;
-use hitch_tests::{bin, launch, logs, terminate, write_config};
+use hitch_tests::{bin, launch, logs, sim_servo_config, terminate};
 use rt_config::clock::monotonic_ns;
 use shared_types::{services, ExecOutcome, ExecPhase, ExecReason, ExecutionStatusV1, ProcessId, SimGroundTruthV1};
 use std::process::{Child, Command, Stdio};
@@ -14,18 +14,7 @@ use std::time::{Duration, Instant};
 const HB_TIMEOUT_MS: u64 = 200;
 
 fn config(dir: &std::path::Path, domain: &TestDomain, host: &str) -> std::path::PathBuf {
-    let extra = format!(
-        "\n[perception]\nenabled = false\n\n[sim]\nenabled = true\nbind_ip = \"{host}\"\ncamera_rate_hz = 0.0\ninitial_state = \"uncrossed\"\nmujoco_plugin_dir = \"{}\"\n",
-        concat!(env!("CARGO_MANIFEST_DIR"), "/../.native/mujoco_plugin")
-    );
-    let cfg = write_config(dir, &domain.cfg, &dir.join("rec"), 15.0, &extra);
-    let text = std::fs::read_to_string(&cfg)
-        .unwrap()
-        .replace("[capture]\n", "[capture]\nenabled = false\n")
-        .replace("[inference]\n", "[inference]\nenabled = false\n")
-        .replace("robot_host = \"none\"", &format!("robot_host = \"{host}\"\nheartbeat_timeout_ms = {HB_TIMEOUT_MS}"));
-    std::fs::write(&cfg, text).unwrap();
-    cfg
+    sim_servo_config(dir, &domain.cfg, host, "", &format!("heartbeat_timeout_ms = {HB_TIMEOUT_MS}"))
 }
 
 fn source(cfg: &std::path::Path, pick: [f32; 3], place: [f32; 3]) -> Child {

@@ -283,6 +283,7 @@ fn run_robot(
     // runs without one (heartbeats, actions and the stale check go on; the motion holds).
     let package_wait = std::time::Duration::from_nanos(5 * period_ns);
     let mut prev_woke_ns = 0u64;
+    let mut t_ctrl_prev_s = 0.0f64;
     let mut last_cmd = Command::hold(false);
     heartbeat.set(HealthState::Starting, "connecting to the controller");
 
@@ -303,9 +304,16 @@ fn run_robot(
                 let now = monotonic_ns();
                 if fresh && prev_woke_ns != 0 {
                     hist.record(st_period, (now - prev_woke_ns).abs_diff(period_ns));
+                    // Packages this loop never saw (it overran): counted, as the timer's missed
+                    // cycles are; the motion still advances one period (never a jump).
+                    let dt_ctrl_s = l.state.t_controller_s - t_ctrl_prev_s;
+                    if dt_ctrl_s.is_finite() && dt_ctrl_s > 1.5 * dt_s {
+                        missed_total += (dt_ctrl_s / dt_s).round() as u64 - 1;
+                    }
                 }
                 if fresh {
                     prev_woke_ns = now;
+                    t_ctrl_prev_s = l.state.t_controller_s;
                 }
                 (now, fresh)
             }
@@ -359,6 +367,11 @@ fn run_robot(
         }
         if lost {
             link = None;
+            // Nothing of the old link is ever re-sent; the timer paces the reconnects from now
+            // (rebuilt: it has not run while the controller clocked the loop).
+            last_cmd = Command::hold(false);
+            prev_woke_ns = 0;
+            timer = PeriodicTimer::new(1_000_000_000 / cfg.rate_hz as u64)?.with_spin_ns(cfg.spin_us * 1_000);
             next_connect_ns = monotonic_ns() + 200_000_000;
             heartbeat.set(HealthState::Fault, "RTDE link lost; reconnecting");
             if !matches!(mode, Mode::Idle) {
