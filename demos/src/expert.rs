@@ -161,16 +161,16 @@ impl Default for ExpertParams {
 impl ExpertParams {
     /// The tie for stiff rope–rope contact (docs/sim.md, "Expert ties that hold"): the end is
     /// tucked on past the loaded strand to 480° (not 410°: a nip under the unloaded hole leg
-    /// lets the turn slide round), then dressed, pulled 3 cm out and 45° on round, which draws
+    /// lets the turn slide round), then dressed, pulled 2 cm out and 45° on round, which draws
     /// the slack of the turn through the nip before any load, and once more when the end still
     /// lies short of 505° (a route ended early by the pole's clearance). Strands that cannot pass through
     /// each other are what makes the dress safe; with soft contact it drags them through.
     pub fn snug() -> ExpertParams {
         ExpertParams {
             tuck: [(0.062, 325f64.to_radians()), (0.058, 400f64.to_radians()), (0.056, 480f64.to_radians())],
-            // 3 cm, not 2 (run F, 93/100): all 7 of run F's sliding ties (2.1–10.1 cm through
-            // the nip) and 7 of its holding ones hold at 3 cm, 0.2–1.7 cm through (ninth session).
-            dress_m: 0.03,
+            // 3 cm (ninth session) held all 7 of run F's sliding ties and 7 of its holding ones,
+            // but made others slide that hold at 2 cm (run G, bench/README.md): no better.
+            dress_m: 0.02,
             dress_round_rad: 45f64.to_radians(),
             // Runs E and E2 (seeds 1–70): every tie whose end lay short of 500° after the
             // dress slid (6 of 6, 2.5–3.9 cm through the nip), 60 of the 64 past 505° held.
