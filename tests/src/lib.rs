@@ -137,3 +137,56 @@ pub fn logs(run_dir: &Path) -> String {
     }
     out
 }
+
+/// Stops a process set (`hitch up`) even when an assertion fails first.
+pub struct Guard(pub Child);
+impl Drop for Guard {
+    fn drop(&mut self) {
+        if let Ok(None) = self.0.try_wait() {
+            let _ = terminate(&mut self.0, Duration::from_secs(5));
+        }
+    }
+}
+
+/// Appends what the sim's ground-truth and the servo's status topics hold now.
+pub fn drain(
+    gt: &hitch_bus::Subscriber<shared_types::SimGroundTruthV1>,
+    st: &hitch_bus::Subscriber<shared_types::ExecutionStatusV1>,
+    truth: &mut Vec<shared_types::SimGroundTruthV1>,
+    statuses: &mut Vec<shared_types::ExecutionStatusV1>,
+) {
+    while let Some(g) = gt.receive().expect("ground truth") {
+        truth.push(*g);
+    }
+    while let Some(s) = st.receive().expect("exec status") {
+        statuses.push(*s);
+    }
+}
+
+/// Drains until the servo has reported settled (connected, at its observation pose) and ground
+/// truth has come; fails with the set's logs after `limit`.
+pub fn wait_settled(
+    gt: &hitch_bus::Subscriber<shared_types::SimGroundTruthV1>,
+    st: &hitch_bus::Subscriber<shared_types::ExecutionStatusV1>,
+    truth: &mut Vec<shared_types::SimGroundTruthV1>,
+    statuses: &mut Vec<shared_types::ExecutionStatusV1>,
+    limit: Duration,
+    run_dir: &Path,
+) {
+    let t0 = Instant::now();
+    while !(statuses.iter().any(|s| s.settled == 1) && !truth.is_empty()) {
+        assert!(t0.elapsed() < limit, "servo never settled\n{}", logs(run_dir));
+        std::thread::sleep(Duration::from_millis(10));
+        drain(gt, st, truth, statuses);
+    }
+}
+
+/// A rope point 70 % along the centreline and a place point 8 cm further from the pole.
+pub fn pick_place(g: &shared_types::SimGroundTruthV1) -> ([f32; 3], [f32; 3]) {
+    let k = g.centreline_count as usize * 7 / 10;
+    let (a, b) = (g.centreline_m[k], g.centreline_m[k + 1]);
+    let pick = [(a[0] + b[0]) / 2.0, (a[1] + b[1]) / 2.0, (a[2] + b[2]) / 2.0];
+    let d = [pick[0] - g.pole_x_m, pick[1] - g.pole_y_m];
+    let n = (d[0] * d[0] + d[1] * d[1]).sqrt();
+    (pick, [pick[0] + 0.08 * d[0] / n, pick[1] + 0.08 * d[1] / n, pick[2]])
+}

@@ -8,20 +8,10 @@
 
 use hitch_bus::testing::TestDomain;
 use hitch_bus::Bus;
-use hitch_tests::{bin, launch, logs, sim_servo_config, terminate};
+use hitch_tests::{bin, drain, launch, logs, pick_place, sim_servo_config, wait_settled, Guard};
 use shared_types::{services, ExecOutcome, ExecutionStatusV1, ProcessId, SimGroundTruthV1};
-use std::process::{Child, Command, Stdio};
+use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
-
-/// Stops a process set even when an assertion fails first.
-struct Guard(Child);
-impl Drop for Guard {
-    fn drop(&mut self) {
-        if let Ok(None) = self.0.try_wait() {
-            let _ = terminate(&mut self.0, Duration::from_secs(5));
-        }
-    }
-}
 
 /// Runs one pick–place on a cell at `factor` with the servo on `clock`; returns the motion's
 /// span in sim time (first to last ground-truth sample where the arm moved), s.
@@ -38,28 +28,9 @@ fn motion_sim_s(name: &str, host: &str, factor: f64, clock: &str) -> f64 {
     let _up = Guard(launch(&cfg, &run_dir));
     let mut truth: Vec<SimGroundTruthV1> = Vec::new();
     let mut statuses: Vec<ExecutionStatusV1> = Vec::new();
-    let pump = |truth: &mut Vec<SimGroundTruthV1>, statuses: &mut Vec<ExecutionStatusV1>| {
-        while let Some(g) = gt.receive().unwrap() {
-            truth.push(*g);
-        }
-        while let Some(s) = st.receive().unwrap() {
-            statuses.push(*s);
-        }
-    };
-    let t0 = Instant::now();
-    while !(statuses.iter().any(|s| s.settled == 1) && !truth.is_empty()) {
-        assert!(t0.elapsed() < Duration::from_secs(60), "{name}: servo never settled\n{}", logs(&run_dir));
-        std::thread::sleep(Duration::from_millis(10));
-        pump(&mut truth, &mut statuses);
-    }
-    // A rope point 70 % along, placed 8 cm further from the pole.
-    let g = *truth.last().unwrap();
-    let k = g.centreline_count as usize * 7 / 10;
-    let (a, b) = (g.centreline_m[k], g.centreline_m[k + 1]);
-    let pick = [(a[0] + b[0]) / 2.0, (a[1] + b[1]) / 2.0, (a[2] + b[2]) / 2.0];
-    let d = [pick[0] - g.pole_x_m, pick[1] - g.pole_y_m];
-    let n = (d[0] * d[0] + d[1] * d[1]).sqrt();
-    let place = [pick[0] + 0.08 * d[0] / n, pick[1] + 0.08 * d[1] / n, pick[2]];
+    let pump = |truth: &mut Vec<SimGroundTruthV1>, statuses: &mut Vec<ExecutionStatusV1>| drain(&gt, &st, truth, statuses);
+    wait_settled(&gt, &st, &mut truth, &mut statuses, Duration::from_secs(60), &run_dir);
+    let (pick, place) = pick_place(truth.last().unwrap());
     let xyz = |p: [f32; 3]| format!("{},{},{}", p[0], p[1], p[2]);
     truth.clear();
     statuses.clear();

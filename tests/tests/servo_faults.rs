@@ -5,7 +5,7 @@
 
 use hitch_bus::testing::TestDomain;
 use hitch_bus::Bus;
-use hitch_tests::{bin, launch, logs, sim_servo_config, terminate};
+use hitch_tests::{bin, drain, launch, logs, pick_place, sim_servo_config, terminate, wait_settled, Guard};
 use rt_config::clock::monotonic_ns;
 use shared_types::{services, ExecOutcome, ExecPhase, ExecReason, ExecutionStatusV1, ProcessId, SimGroundTruthV1};
 use std::process::{Child, Command, Stdio};
@@ -29,26 +29,6 @@ fn source(cfg: &std::path::Path, pick: [f32; 3], place: [f32; 3]) -> Child {
         .unwrap()
 }
 
-/// A rope point 70 % along and a place point 8 cm further from the pole.
-fn pick_place(g: &SimGroundTruthV1) -> ([f32; 3], [f32; 3]) {
-    let k = g.centreline_count as usize * 7 / 10;
-    let (a, b) = (g.centreline_m[k], g.centreline_m[k + 1]);
-    let pick = [(a[0] + b[0]) / 2.0, (a[1] + b[1]) / 2.0, (a[2] + b[2]) / 2.0];
-    let d = [pick[0] - g.pole_x_m, pick[1] - g.pole_y_m];
-    let n = (d[0] * d[0] + d[1] * d[1]).sqrt();
-    (pick, [pick[0] + 0.08 * d[0] / n, pick[1] + 0.08 * d[1] / n, pick[2]])
-}
-
-/// Stops the process set even when an assertion fails first.
-struct Guard(Child);
-impl Drop for Guard {
-    fn drop(&mut self) {
-        if let Ok(None) = self.0.try_wait() {
-            let _ = terminate(&mut self.0, Duration::from_secs(5));
-        }
-    }
-}
-
 fn max_dq(a: &[f64; 6], b: &[f64; 6]) -> f64 {
     (0..6).map(|j| (a[j] - b[j]).abs()).fold(0.0, f64::max)
 }
@@ -65,21 +45,9 @@ fn servo_completes_an_action_and_stops_when_the_command_source_dies() {
     let mut up = Guard(launch(&cfg, &run_dir));
     let mut truth: Vec<SimGroundTruthV1> = Vec::new();
     let mut statuses: Vec<ExecutionStatusV1> = Vec::new();
-    let pump = |truth: &mut Vec<SimGroundTruthV1>, statuses: &mut Vec<ExecutionStatusV1>| {
-        while let Some(g) = gt.receive().unwrap() {
-            truth.push(*g);
-        }
-        while let Some(s) = st.receive().unwrap() {
-            statuses.push(*s);
-        }
-    };
+    let pump = |truth: &mut Vec<SimGroundTruthV1>, statuses: &mut Vec<ExecutionStatusV1>| drain(&gt, &st, truth, statuses);
     // Wait until the servo is connected and settled at the observation pose.
-    let t0 = Instant::now();
-    while !(statuses.iter().any(|s| s.settled == 1) && !truth.is_empty()) {
-        assert!(t0.elapsed() < Duration::from_secs(40), "servo never settled\n{}", logs(&run_dir));
-        std::thread::sleep(Duration::from_millis(10));
-        pump(&mut truth, &mut statuses);
-    }
+    wait_settled(&gt, &st, &mut truth, &mut statuses, Duration::from_secs(40), &run_dir);
 
     // 1. A live command source: the action completes, the servo reports it done and settled.
     let (pick, place) = pick_place(truth.last().unwrap());
