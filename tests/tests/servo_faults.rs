@@ -1,7 +1,9 @@
 //! The servo process on the simulated cell over RTDE: a valid action from a command source runs to
 //! completion and the servo reports settled; when the command source dies mid-action the arm
 //! decelerates and is still within 50 ms after the heartbeat timeout (measured on the sim's
-//! ground-truth joint positions) and does not move again until a fresh action.
+//! ground-truth joint positions) and does not move again until a fresh action. A servo killed
+//! (kill -9) or terminated (SIGTERM) mid-motion leaves the arm still: the controller's RTDE
+//! watchdog, or the servo's own controlled stop; a restarted servo never resumes the action.
 
 use hitch_bus::testing::TestDomain;
 use hitch_bus::Bus;
@@ -180,6 +182,131 @@ fn servo_completes_an_action_and_stops_when_the_command_source_dies() {
     }
     let _ = src.kill();
     let _ = src.wait();
+    let (_, status) = terminate(&mut up.0, Duration::from_secs(10));
+    assert!(status.is_some_and(|s| s.success()), "{}", logs(&run_dir));
+}
+
+/// The servo's entry in the launcher's `status.json`: (pid, state, restarts).
+fn servo_status(run_dir: &std::path::Path) -> (i64, String, i64) {
+    let text = std::fs::read_to_string(run_dir.join("status.json")).unwrap();
+    let v: serde_json::Value = serde_json::from_str(&text).unwrap();
+    let s = v["processes"].as_array().unwrap().iter().find(|p| p["name"] == "servo").unwrap().clone();
+    (s["pid"].as_i64().unwrap(), s["state"].as_str().unwrap().to_string(), s["restarts"].as_i64().unwrap())
+}
+
+/// Ground truth after `from_ns` never moves by 1e-4 rad between samples; returns how many.
+fn still_after(truth: &[SimGroundTruthV1], from_ns: u64, what: &str) -> usize {
+    let after: Vec<&SimGroundTruthV1> = truth.iter().filter(|g| g.header.t_capture_ns >= from_ns).collect();
+    for p in after.windows(2) {
+        let d = max_dq(&p[0].q_rad, &p[1].q_rad);
+        assert!(d < 1e-4, "{what}: the arm moved {d} rad between samples");
+    }
+    after.len()
+}
+
+/// The arm was moving just before `t_ns` (the fault hit a motion, not a pause).
+fn moving_before(truth: &[SimGroundTruthV1], t_ns: u64) -> bool {
+    let before: Vec<&SimGroundTruthV1> = truth.iter().filter(|g| g.header.t_capture_ns < t_ns).collect();
+    let w = &before[before.len().saturating_sub(3)..];
+    w.len() >= 2 && max_dq(&w[0].q_rad, &w[w.len() - 1].q_rad) > 1e-3
+}
+
+#[test]
+fn a_servo_killed_or_terminated_mid_motion_leaves_the_arm_still_and_never_resumes_the_action() {
+    let domain = TestDomain::new("servokill");
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = config(tmp.path(), &domain, "127.0.0.45");
+    // The restart waits 1 s, longer than the controller's watchdog (5 Hz), which must act first.
+    let text = std::fs::read_to_string(&cfg).unwrap();
+    std::fs::write(&cfg, text.replace("backoff_ms = 100, backoff_max_ms = 1000", "backoff_ms = 1000, backoff_max_ms = 2000")).unwrap();
+    let run_dir = tmp.path().join("run");
+    let tap = Bus::open(&domain.cfg, "servokill-tap", ProcessId::Tool).unwrap();
+    let gt = tap.subscriber::<SimGroundTruthV1>(services::SIM_GROUND_TRUTH).unwrap();
+    let st = tap.subscriber::<ExecutionStatusV1>(services::EXEC_STATUS).unwrap();
+    let mut up = Guard(launch(&cfg, &run_dir));
+    let mut truth: Vec<SimGroundTruthV1> = Vec::new();
+    let mut statuses: Vec<ExecutionStatusV1> = Vec::new();
+    wait_settled(&gt, &st, &mut truth, &mut statuses, Duration::from_secs(40), &run_dir);
+    let pump_for = |d: Duration, truth: &mut Vec<SimGroundTruthV1>, statuses: &mut Vec<ExecutionStatusV1>| {
+        let t = Instant::now();
+        while t.elapsed() < d {
+            std::thread::sleep(Duration::from_millis(5));
+            drain(&gt, &st, truth, statuses);
+        }
+    };
+    // An action from a live source, into its transport (where the arm moves fastest).
+    let start_transport = |truth: &mut Vec<SimGroundTruthV1>, statuses: &mut Vec<ExecutionStatusV1>| -> Guard {
+        statuses.clear();
+        let (pick, place) = pick_place(truth.last().unwrap());
+        let src = Guard(source(&cfg, pick, place));
+        let t = Instant::now();
+        while !statuses.iter().any(|s| s.phase == ExecPhase::Transport as u32) {
+            assert!(t.elapsed() < Duration::from_secs(40), "never reached transport: {:?}\n{}", statuses.last(), logs(&run_dir));
+            std::thread::sleep(Duration::from_millis(2));
+            drain(&gt, &st, truth, statuses);
+        }
+        std::thread::sleep(Duration::from_millis(300));
+        drain(&gt, &st, truth, statuses);
+        src
+    };
+
+    // 1. kill -9 mid-motion: nothing in the servo runs any more. The control program holds the
+    // last target and the controller's RTDE watchdog (5 Hz on the keep-alive register) ends
+    // it. The
+    // launcher restarts the servo; with the source still alive and its action on the bus, the
+    // new servo reconnects and holds: the old action is never resumed.
+    let src = start_transport(&mut truth, &mut statuses);
+    let (pid0, _, restarts0) = servo_status(&run_dir);
+    // SAFETY: kill -9 of the servo the launcher started (fault injection).
+    unsafe { libc::kill(pid0 as libc::pid_t, libc::SIGKILL) };
+    let t_kill_ns = monotonic_ns();
+    statuses.clear();
+    let t = Instant::now();
+    let restarted_pid = loop {
+        assert!(t.elapsed() < Duration::from_secs(30), "the servo was not restarted and linked again: {:?}\n{}", statuses.last(), logs(&run_dir));
+        std::thread::sleep(Duration::from_millis(10));
+        drain(&gt, &st, &mut truth, &mut statuses);
+        let (pid, state, restarts) = servo_status(&run_dir);
+        let from_new = statuses.iter().any(|s| s.header.t_publish_ns > t_kill_ns && s.settled == 1);
+        if pid != pid0 && state == "running" && restarts == restarts0 + 1 && from_new {
+            break pid;
+        }
+    };
+    pump_for(Duration::from_millis(1500), &mut truth, &mut statuses);
+    assert!(moving_before(&truth, t_kill_ns), "the arm was not moving when the servo was killed");
+    // Watchdog 200 ms + the controller's stop.
+    let n = still_after(&truth, t_kill_ns + 600_000_000, "after kill -9 and the restart");
+    assert!(n > 50, "too few ground-truth samples after the kill ({n})");
+    let in_motion = |s: &&ExecutionStatusV1| (ExecPhase::PreGrasp as u32..=ExecPhase::Retreat as u32).contains(&s.phase);
+    let resumed = statuses.iter().filter(|s| s.header.t_publish_ns > t_kill_ns).find(in_motion);
+    assert!(resumed.is_none(), "the restarted servo ran an action: {resumed:?}");
+    // It was the controller's watchdog that stopped the program (as on a UR).
+    let watchdog_stops = |run_dir: &std::path::Path| logs(run_dir).matches("ProgramStopped(\"RTDE watchdog").count();
+    assert_eq!(watchdog_stops(&run_dir), 1, "{}", logs(&run_dir).lines().filter(|l| l.contains("sim-controller")).collect::<Vec<_>>().join("\n"));
+    drop(src);
+
+    // 2. SIGTERM mid-motion: the servo's own controlled stop (the controller-clocked package
+    // wait is interrupted, which is no link loss), a Shutdown status, a clean exit, and the
+    // launcher does not restart a servo that was told to stop.
+    let src = start_transport(&mut truth, &mut statuses);
+    // SAFETY: signalling the servo the launcher started.
+    unsafe { libc::kill(restarted_pid as libc::pid_t, libc::SIGTERM) };
+    let t_term_ns = monotonic_ns();
+    pump_for(Duration::from_millis(2500), &mut truth, &mut statuses);
+    assert!(moving_before(&truth, t_term_ns), "the arm was not moving at the SIGTERM");
+    let statuses: Vec<ExecutionStatusV1> = statuses.into_iter().filter(|s| s.header.t_publish_ns > t_term_ns).collect();
+    let stop = statuses.iter().find(|s| s.reason == ExecReason::Shutdown as u32);
+    let stop = stop.unwrap_or_else(|| panic!("no Shutdown status after SIGTERM: {:?}\n{}", statuses.last(), logs(&run_dir)));
+    assert_eq!(stop.phase, ExecPhase::Stopping as u32);
+    assert_eq!(stop.outcome, ExecOutcome::Failed as u32, "the interrupted action must not count as done");
+    assert!(!statuses.iter().any(|s| s.reason == ExecReason::RtdeLost as u32), "SIGTERM was taken for a lost link");
+    let n = still_after(&truth, t_term_ns + 600_000_000, "after SIGTERM");
+    assert!(n > 50, "too few ground-truth samples after SIGTERM ({n})");
+    // The servo stopped the arm and ended the program itself, before any watchdog.
+    assert_eq!(watchdog_stops(&run_dir), 1, "the servo left the stop to the controller's watchdog\n{}", logs(&run_dir));
+    let (pid, state, _) = servo_status(&run_dir);
+    assert_eq!((pid, state.as_str()), (restarted_pid, "exited"), "{}", logs(&run_dir));
+    drop(src);
     let (_, status) = terminate(&mut up.0, Duration::from_secs(10));
     assert!(status.is_some_and(|s| s.success()), "{}", logs(&run_dir));
 }

@@ -516,16 +516,22 @@ fn run_robot(
         }
     }
     // Shutdown: decelerate to a stop (at most 1 s), then end the control program.
-    if let Some(l) = link.as_mut() {
-        for _ in 0..500 {
-            let _ = l.poll();
-            let _ = l.send(&Command::stop(l.state.gripper_closed(), 10.0));
-            if l.state.still() {
-                break;
+    match link.as_mut() {
+        Some(l) => {
+            let mut cycles = 0;
+            while cycles < 500 {
+                cycles += 1;
+                let _ = l.poll();
+                let _ = l.send(&Command::stop(l.state.gripper_closed(), 10.0));
+                if l.state.still() {
+                    break;
+                }
+                std::thread::sleep(std::time::Duration::from_millis(2));
             }
-            std::thread::sleep(std::time::Duration::from_millis(2));
+            let quit = l.quit();
+            eprintln!("hitch-servo: termination requested: stop sent for {cycles} cycles (still {}), control program quit {quit:?}", l.state.still());
         }
-        let _ = l.quit();
+        None => eprintln!("hitch-servo: termination requested with no controller link"),
     }
     if !matches!(mode, Mode::Idle) {
         last.outcome = ExecOutcome::Failed;
