@@ -234,7 +234,7 @@ impl Controller {
             }
             self.stop_motion_hold();
             self.program = Program::Robohitch { gripper: -1 };
-            // The program's first line: rtde_set_watchdog("input_int_register_26", 10, "stop").
+            // The program's first line: rtde_set_watchdog("input_int_register_26", 5, "stop").
             self.watchdog = Some(Watchdog { register: hitch_rtde::control_registers::KEEPALIVE, min_hz: hitch_rtde::control_registers::WATCHDOG_HZ, armed_cycle: self.cycle });
             self.event(ControllerEvent::ProgramStarted(p.name));
         } else if p.name.is_empty() && p.text.starts_with("stop") {

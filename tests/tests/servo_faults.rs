@@ -194,12 +194,17 @@ fn servo_status(run_dir: &std::path::Path) -> (i64, String, i64) {
     (s["pid"].as_i64().unwrap(), s["state"].as_str().unwrap().to_string(), s["restarts"].as_i64().unwrap())
 }
 
-/// Ground truth after `from_ns` never moves by 1e-4 rad between samples; returns how many.
+/// Ground truth after `from_ns` never moves by 1e-4 rad between samples (50 Hz) nor by 1e-3 rad
+/// in all (no slow creep); returns how many samples.
 fn still_after(truth: &[SimGroundTruthV1], from_ns: u64, what: &str) -> usize {
     let after: Vec<&SimGroundTruthV1> = truth.iter().filter(|g| g.header.t_capture_ns >= from_ns).collect();
     for p in after.windows(2) {
         let d = max_dq(&p[0].q_rad, &p[1].q_rad);
         assert!(d < 1e-4, "{what}: the arm moved {d} rad between samples");
+    }
+    if let (Some(a), Some(b)) = (after.first(), after.last()) {
+        let d = max_dq(&a.q_rad, &b.q_rad);
+        assert!(d < 1e-3, "{what}: the arm crept {d} rad");
     }
     after.len()
 }
@@ -218,6 +223,7 @@ fn a_servo_killed_or_terminated_mid_motion_leaves_the_arm_still_and_never_resume
     let cfg = config(tmp.path(), &domain, "127.0.0.45");
     // The restart waits 1 s, longer than the controller's watchdog (5 Hz), which must act first.
     let text = std::fs::read_to_string(&cfg).unwrap();
+    assert!(text.contains("backoff_ms = 100, backoff_max_ms = 1000"), "the test header's restart policy changed");
     std::fs::write(&cfg, text.replace("backoff_ms = 100, backoff_max_ms = 1000", "backoff_ms = 1000, backoff_max_ms = 2000")).unwrap();
     let run_dir = tmp.path().join("run");
     let tap = Bus::open(&domain.cfg, "servokill-tap", ProcessId::Tool).unwrap();
@@ -250,12 +256,18 @@ fn a_servo_killed_or_terminated_mid_motion_leaves_the_arm_still_and_never_resume
         src
     };
 
-    // 1. kill -9 mid-motion: nothing in the servo runs any more. The control program holds the
-    // last target and the controller's RTDE watchdog (5 Hz on the keep-alive register) ends
-    // it. The
-    // launcher restarts the servo; with the source still alive and its action on the bus, the
-    // new servo reconnects and holds: the old action is never resumed.
+    let watchdog_stops = |run_dir: &std::path::Path| logs(run_dir).matches("ProgramStopped(\"RTDE watchdog").count();
+    let servo_log = |run_dir: &std::path::Path| std::fs::read_to_string(run_dir.join("logs").join("servo.log")).unwrap_or_default();
+
+    // 1. kill -9 mid-motion: nothing in the servo runs any more. The control program servoes to
+    // the last target it got (a frozen target: the arm stops within the program's tracking and
+    // acceleration limits, abruptly on a real UR) until the controller's RTDE watchdog (5 Hz on
+    // the keep-alive register) ends it. The launcher restarts the servo, which reconnects and
+    // holds. The source, still alive, then publishes the interrupted action again with its
+    // original capture time: the new servo (which knows no earlier action) rejects it as too
+    // old and the arm does not move.
     let src = start_transport(&mut truth, &mut statuses);
+    let watchdog_before = watchdog_stops(&run_dir);
     let (pid0, _, restarts0) = servo_status(&run_dir);
     // SAFETY: kill -9 of the servo the launcher started (fault injection).
     unsafe { libc::kill(pid0 as libc::pid_t, libc::SIGKILL) };
@@ -272,23 +284,30 @@ fn a_servo_killed_or_terminated_mid_motion_leaves_the_arm_still_and_never_resume
             break pid;
         }
     };
+    pump_for(Duration::from_millis(500), &mut truth, &mut statuses);
+    // SAFETY: signalling the fault source this test started.
+    unsafe { libc::kill(src.0.id() as libc::pid_t, libc::SIGUSR1) };
+    let t_resend_ns = monotonic_ns();
     pump_for(Duration::from_millis(1500), &mut truth, &mut statuses);
+    let rejected = statuses.iter().find(|s| s.header.t_publish_ns > t_resend_ns && s.outcome == ExecOutcome::Rejected as u32);
+    let rejected = rejected.unwrap_or_else(|| panic!("the re-sent old action was not rejected: {:?}\n{}", statuses.last(), logs(&run_dir)));
+    assert_eq!(rejected.reason, ExecReason::ObservationTooOld as u32, "{rejected:?}");
     assert!(moving_before(&truth, t_kill_ns), "the arm was not moving when the servo was killed");
     // Watchdog 200 ms + the controller's stop.
     let n = still_after(&truth, t_kill_ns + 600_000_000, "after kill -9 and the restart");
     assert!(n > 50, "too few ground-truth samples after the kill ({n})");
-    let in_motion = |s: &&ExecutionStatusV1| (ExecPhase::PreGrasp as u32..=ExecPhase::Retreat as u32).contains(&s.phase);
+    let in_motion = |s: &&ExecutionStatusV1| (ExecPhase::PreGrasp as u32..=ExecPhase::Retreat as u32).contains(&s.phase) || s.phase == ExecPhase::Return as u32;
     let resumed = statuses.iter().filter(|s| s.header.t_publish_ns > t_kill_ns).find(in_motion);
     assert!(resumed.is_none(), "the restarted servo ran an action: {resumed:?}");
-    // It was the controller's watchdog that stopped the program (as on a UR).
-    let watchdog_stops = |run_dir: &std::path::Path| logs(run_dir).matches("ProgramStopped(\"RTDE watchdog").count();
-    assert_eq!(watchdog_stops(&run_dir), 1, "{}", logs(&run_dir).lines().filter(|l| l.contains("sim-controller")).collect::<Vec<_>>().join("\n"));
+    // It was the controller's watchdog that ended the program (as on a UR).
+    assert!(watchdog_stops(&run_dir) > watchdog_before, "{}", logs(&run_dir).lines().filter(|l| l.contains("sim-controller")).collect::<Vec<_>>().join("\n"));
     drop(src);
 
     // 2. SIGTERM mid-motion: the servo's own controlled stop (the controller-clocked package
     // wait is interrupted, which is no link loss), a Shutdown status, a clean exit, and the
     // launcher does not restart a servo that was told to stop.
     let src = start_transport(&mut truth, &mut statuses);
+    let watchdog_before = watchdog_stops(&run_dir);
     // SAFETY: signalling the servo the launcher started.
     unsafe { libc::kill(restarted_pid as libc::pid_t, libc::SIGTERM) };
     let t_term_ns = monotonic_ns();
@@ -300,10 +319,15 @@ fn a_servo_killed_or_terminated_mid_motion_leaves_the_arm_still_and_never_resume
     assert_eq!(stop.phase, ExecPhase::Stopping as u32);
     assert_eq!(stop.outcome, ExecOutcome::Failed as u32, "the interrupted action must not count as done");
     assert!(!statuses.iter().any(|s| s.reason == ExecReason::RtdeLost as u32), "SIGTERM was taken for a lost link");
+    // Its own stop, on the link it had (a wait interrupted by the signal is no link loss), and
+    // the controller confirmed the program ended.
+    let log = servo_log(&run_dir);
+    assert!(log.contains("termination requested: stop sent for") && log.contains("program ended true"), "{log}");
+    assert!(!log.contains("termination requested with no controller link"), "{log}");
     let n = still_after(&truth, t_term_ns + 600_000_000, "after SIGTERM");
     assert!(n > 50, "too few ground-truth samples after SIGTERM ({n})");
     // The servo stopped the arm and ended the program itself, before any watchdog.
-    assert_eq!(watchdog_stops(&run_dir), 1, "the servo left the stop to the controller's watchdog\n{}", logs(&run_dir));
+    assert_eq!(watchdog_stops(&run_dir), watchdog_before, "the servo left the stop to the controller's watchdog\n{}", logs(&run_dir));
     let (pid, state, _) = servo_status(&run_dir);
     assert_eq!((pid, state.as_str()), (restarted_pid, "exited"), "{}", logs(&run_dir));
     drop(src);

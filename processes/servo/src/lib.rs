@@ -528,8 +528,21 @@ fn run_robot(
                 }
                 std::thread::sleep(std::time::Duration::from_millis(2));
             }
+            let still = l.state.still();
             let quit = l.quit();
-            eprintln!("hitch-servo: termination requested: stop sent for {cycles} cycles (still {}), control program quit {quit:?}", l.state.still());
+            // The controller's word that the program ended (quit only sends the request).
+            let mut ended = false;
+            for _ in 0..50 {
+                if l.poll().is_err() {
+                    break;
+                }
+                if !l.state.program_running {
+                    ended = true;
+                    break;
+                }
+                std::thread::sleep(std::time::Duration::from_millis(2));
+            }
+            eprintln!("hitch-servo: termination requested: stop sent for {cycles} cycles (still {still}), quit {quit:?}, program ended {ended}");
         }
         None => eprintln!("hitch-servo: termination requested with no controller link"),
     }

@@ -1,6 +1,7 @@
 //! Fault-injection node: a command source that publishes heartbeats (as the expert) every 50 ms
 //! and, after 0.3 s, one valid pick–place action; then keeps beating until killed. Tests kill it
-//! mid-action to check that the servo stops the arm.
+//! mid-action to check that the servo stops the arm. SIGUSR1 publishes the same action again
+//! (its original capture time: a stale observation), as a source replaying old data would.
 //!
 //! usage: fault-action-source --config F --pick X,Y,Z --place X,Y,Z [--theta-rad T]
 
@@ -8,7 +9,14 @@ use hitch_bus::Bus;
 use rt_config::clock::monotonic_ns;
 use shared_types::{services, ActionStatus, ActionV1, HealthState, HeartbeatV1, ProcessId};
 
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
+
+static REPEAT: AtomicBool = AtomicBool::new(false);
+
+extern "C" fn on_usr1(_: libc::c_int) {
+    REPEAT.store(true, Ordering::SeqCst);
+}
 
 fn xyz(s: &str) -> [f32; 3] {
     let v: Vec<f32> = s.split(',').filter_map(|p| p.trim().parse().ok()).collect();
@@ -39,7 +47,10 @@ fn main() {
         }
         std::thread::sleep(Duration::from_millis(20));
     }
+    // SAFETY: the handler only stores to an atomic (async-signal-safe).
+    unsafe { libc::signal(libc::SIGUSR1, on_usr1 as extern "C" fn(libc::c_int) as libc::sighandler_t) };
     let mut beats = 0u64;
+    let mut t_action_ns = 0u64;
     loop {
         let _ = hb.publish(|m| {
             m.header.t_capture_ns = monotonic_ns();
@@ -48,8 +59,11 @@ fn main() {
         });
         beats += 1;
         if beats == 6 {
+            t_action_ns = monotonic_ns();
+        }
+        if beats == 6 || (t_action_ns != 0 && REPEAT.swap(false, Ordering::SeqCst)) {
             let _ = act.publish(|a| {
-                a.header.t_capture_ns = monotonic_ns();
+                a.header.t_capture_ns = t_action_ns;
                 a.frame_seq = 1;
                 a.keypoints_seq = 1;
                 a.status = ActionStatus::Valid as u32;
