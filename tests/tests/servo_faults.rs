@@ -19,6 +19,32 @@ fn config(dir: &std::path::Path, domain: &TestDomain, host: &str) -> std::path::
     sim_servo_config(dir, &domain.cfg, host, "", &format!("heartbeat_timeout_ms = {HB_TIMEOUT_MS}"))
 }
 
+/// A sim + servo set under `hitch up` (its config passed through `edit` first) and a tap on the
+/// cell's ground truth and the servo's status. Fields drop in order: the set stops first.
+struct Set {
+    up: Guard,
+    gt: hitch_bus::Subscriber<SimGroundTruthV1>,
+    st: hitch_bus::Subscriber<ExecutionStatusV1>,
+    _tap: Bus,
+    cfg: std::path::PathBuf,
+    run_dir: std::path::PathBuf,
+    _domain: TestDomain,
+    _tmp: tempfile::TempDir,
+}
+
+fn start(name: &str, host: &str, edit: impl FnOnce(String) -> String) -> Set {
+    let domain = TestDomain::new(name);
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = config(tmp.path(), &domain, host);
+    std::fs::write(&cfg, edit(std::fs::read_to_string(&cfg).unwrap())).unwrap();
+    let run_dir = tmp.path().join("run");
+    let tap = Bus::open(&domain.cfg, &format!("{name}-tap"), ProcessId::Tool).unwrap();
+    let gt = tap.subscriber::<SimGroundTruthV1>(services::SIM_GROUND_TRUTH).unwrap();
+    let st = tap.subscriber::<ExecutionStatusV1>(services::EXEC_STATUS).unwrap();
+    let up = Guard(launch(&cfg, &run_dir));
+    Set { up, gt, st, _tap: tap, cfg, run_dir, _domain: domain, _tmp: tmp }
+}
+
 fn source(cfg: &std::path::Path, pick: [f32; 3], place: [f32; 3]) -> Child {
     let xyz = |p: [f32; 3]| format!("{},{},{}", p[0], p[1], p[2]);
     Command::new(bin("fault-action-source"))
@@ -37,19 +63,13 @@ fn max_dq(a: &[f64; 6], b: &[f64; 6]) -> f64 {
 
 #[test]
 fn servo_completes_an_action_and_stops_when_the_command_source_dies() {
-    let domain = TestDomain::new("servofault");
-    let tmp = tempfile::tempdir().unwrap();
-    let cfg = config(tmp.path(), &domain, "127.0.0.44");
-    let run_dir = tmp.path().join("run");
-    let tap = Bus::open(&domain.cfg, "servofault-tap", ProcessId::Tool).unwrap();
-    let gt = tap.subscriber::<SimGroundTruthV1>(services::SIM_GROUND_TRUTH).unwrap();
-    let st = tap.subscriber::<ExecutionStatusV1>(services::EXEC_STATUS).unwrap();
-    let mut up = Guard(launch(&cfg, &run_dir));
+    let mut set = start("servofault", "127.0.0.44", |t| t);
+    let (gt, st, cfg, run_dir) = (&set.gt, &set.st, set.cfg.clone(), set.run_dir.clone());
     let mut truth: Vec<SimGroundTruthV1> = Vec::new();
     let mut statuses: Vec<ExecutionStatusV1> = Vec::new();
-    let pump = |truth: &mut Vec<SimGroundTruthV1>, statuses: &mut Vec<ExecutionStatusV1>| drain(&gt, &st, truth, statuses);
+    let pump = |truth: &mut Vec<SimGroundTruthV1>, statuses: &mut Vec<ExecutionStatusV1>| drain(gt, st, truth, statuses);
     // Wait until the servo is connected and settled at the observation pose.
-    wait_settled(&gt, &st, &mut truth, &mut statuses, Duration::from_secs(40), &run_dir);
+    wait_settled(gt, st, &mut truth, &mut statuses, Duration::from_secs(40), &run_dir);
 
     // 1. A live command source: the action completes, the servo reports it done and settled.
     let (pick, place) = pick_place(truth.last().unwrap());
@@ -182,7 +202,7 @@ fn servo_completes_an_action_and_stops_when_the_command_source_dies() {
     }
     let _ = src.kill();
     let _ = src.wait();
-    let (_, status) = terminate(&mut up.0, Duration::from_secs(10));
+    let (_, status) = terminate(&mut set.up.0, Duration::from_secs(10));
     assert!(status.is_some_and(|s| s.success()), "{}", logs(&run_dir));
 }
 
@@ -218,26 +238,20 @@ fn moving_before(truth: &[SimGroundTruthV1], t_ns: u64) -> bool {
 
 #[test]
 fn a_servo_killed_or_terminated_mid_motion_leaves_the_arm_still_and_never_resumes_the_action() {
-    let domain = TestDomain::new("servokill");
-    let tmp = tempfile::tempdir().unwrap();
-    let cfg = config(tmp.path(), &domain, "127.0.0.45");
     // The restart waits 1 s, longer than the controller's watchdog (5 Hz), which must act first.
-    let text = std::fs::read_to_string(&cfg).unwrap();
-    assert!(text.contains("backoff_ms = 100, backoff_max_ms = 1000"), "the test header's restart policy changed");
-    std::fs::write(&cfg, text.replace("backoff_ms = 100, backoff_max_ms = 1000", "backoff_ms = 1000, backoff_max_ms = 2000")).unwrap();
-    let run_dir = tmp.path().join("run");
-    let tap = Bus::open(&domain.cfg, "servokill-tap", ProcessId::Tool).unwrap();
-    let gt = tap.subscriber::<SimGroundTruthV1>(services::SIM_GROUND_TRUTH).unwrap();
-    let st = tap.subscriber::<ExecutionStatusV1>(services::EXEC_STATUS).unwrap();
-    let mut up = Guard(launch(&cfg, &run_dir));
+    let mut set = start("servokill", "127.0.0.45", |text| {
+        assert!(text.contains("backoff_ms = 100, backoff_max_ms = 1000"), "the test header's restart policy changed");
+        text.replace("backoff_ms = 100, backoff_max_ms = 1000", "backoff_ms = 1000, backoff_max_ms = 2000")
+    });
+    let (gt, st, cfg, run_dir) = (&set.gt, &set.st, set.cfg.clone(), set.run_dir.clone());
     let mut truth: Vec<SimGroundTruthV1> = Vec::new();
     let mut statuses: Vec<ExecutionStatusV1> = Vec::new();
-    wait_settled(&gt, &st, &mut truth, &mut statuses, Duration::from_secs(40), &run_dir);
+    wait_settled(gt, st, &mut truth, &mut statuses, Duration::from_secs(40), &run_dir);
     let pump_for = |d: Duration, truth: &mut Vec<SimGroundTruthV1>, statuses: &mut Vec<ExecutionStatusV1>| {
         let t = Instant::now();
         while t.elapsed() < d {
             std::thread::sleep(Duration::from_millis(5));
-            drain(&gt, &st, truth, statuses);
+            drain(gt, st, truth, statuses);
         }
     };
     // An action from a live source, into its transport (where the arm moves fastest).
@@ -249,10 +263,10 @@ fn a_servo_killed_or_terminated_mid_motion_leaves_the_arm_still_and_never_resume
         while !statuses.iter().any(|s| s.phase == ExecPhase::Transport as u32) {
             assert!(t.elapsed() < Duration::from_secs(40), "never reached transport: {:?}\n{}", statuses.last(), logs(&run_dir));
             std::thread::sleep(Duration::from_millis(2));
-            drain(&gt, &st, truth, statuses);
+            drain(gt, st, truth, statuses);
         }
         std::thread::sleep(Duration::from_millis(300));
-        drain(&gt, &st, truth, statuses);
+        drain(gt, st, truth, statuses);
         src
     };
 
@@ -277,7 +291,7 @@ fn a_servo_killed_or_terminated_mid_motion_leaves_the_arm_still_and_never_resume
     let restarted_pid = loop {
         assert!(t.elapsed() < Duration::from_secs(30), "the servo was not restarted and linked again: {:?}\n{}", statuses.last(), logs(&run_dir));
         std::thread::sleep(Duration::from_millis(10));
-        drain(&gt, &st, &mut truth, &mut statuses);
+        drain(gt, st, &mut truth, &mut statuses);
         let (pid, state, restarts) = servo_status(&run_dir);
         let from_new = statuses.iter().any(|s| s.header.t_publish_ns > t_kill_ns && s.settled == 1);
         if pid != pid0 && state == "running" && restarts == restarts0 + 1 && from_new {
@@ -331,6 +345,6 @@ fn a_servo_killed_or_terminated_mid_motion_leaves_the_arm_still_and_never_resume
     let (pid, state, _) = servo_status(&run_dir);
     assert_eq!((pid, state.as_str()), (restarted_pid, "exited"), "{}", logs(&run_dir));
     drop(src);
-    let (_, status) = terminate(&mut up.0, Duration::from_secs(10));
+    let (_, status) = terminate(&mut set.up.0, Duration::from_secs(10));
     assert!(status.is_some_and(|s| s.success()), "{}", logs(&run_dir));
 }
