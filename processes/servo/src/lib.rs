@@ -529,20 +529,12 @@ fn run_robot(
                 std::thread::sleep(std::time::Duration::from_millis(2));
             }
             let still = l.state.still();
-            let quit = l.quit();
-            // The controller's word that the program ended (quit only sends the request).
-            let mut ended = false;
-            for _ in 0..50 {
-                if l.poll().is_err() {
-                    break;
-                }
-                if !l.state.program_running {
-                    ended = true;
-                    break;
-                }
-                std::thread::sleep(std::time::Duration::from_millis(2));
-            }
-            eprintln!("hitch-servo: termination requested: stop sent for {cycles} cycles (still {still}), quit {quit:?}, program ended {ended}");
+            let ended = l.quit_confirmed(std::time::Duration::from_millis(100));
+            let ended = match ended {
+                Ok(e) => e.to_string(),
+                Err(e) => format!("unknown ({e})"),
+            };
+            eprintln!("hitch-servo: termination requested: stop sent for {cycles} cycles (still {still}), program ended {ended}");
         }
         None => eprintln!("hitch-servo: termination requested with no controller link"),
     }

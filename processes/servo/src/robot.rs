@@ -216,6 +216,21 @@ impl RobotLink {
         }
         Ok(())
     }
+
+    /// [`RobotLink::quit`], then the controller's word that the program ended (`quit` only sends
+    /// the request): whether a state package said so within `wait`.
+    pub fn quit_confirmed(&mut self, wait: Duration) -> Result<bool, LinkError> {
+        self.quit()?;
+        let t0 = Instant::now();
+        while t0.elapsed() < wait {
+            self.poll()?;
+            if !self.state.program_running {
+                return Ok(true);
+            }
+            std::thread::sleep(Duration::from_millis(2));
+        }
+        Ok(false)
+    }
 }
 
 /// One action being executed: the plan and where along it the commands are.
