@@ -39,6 +39,9 @@ struct Args {
     /// Profile aid: run only the synthetic 640×480 frame.
     #[arg(long)]
     only_frame: bool,
+    /// Pixel strides the frame is run at (`perception.pixel_stride`), side by side.
+    #[arg(long, value_delimiter = ',', default_value = "1,2")]
+    strides: Vec<usize>,
 }
 
 fn hist() -> Histogram<u64> {
@@ -179,8 +182,52 @@ fn main() -> anyhow::Result<()> {
         }
     }
 
-    // A whole 640×480 frame: segmentation → cloud → keypoints + axes.
-    let cfg = rt_config::PerceptionConfig { kmeans_n_init: args.n_init, ..Default::default() };
+    // A whole 640×480 frame: segmentation → cloud → keypoints + axes, at each pixel stride (1 =
+    // every pixel; `perception.pixel_stride`), with how far each stride's keypoints lie from the
+    // full-resolution ones.
+    let mut first: Option<(usize, Vec<[f32; 3]>, Vec<[f32; 3]>)> = None;
+    for &stride in &args.strides {
+        let (kp, cloud) = frame_bench(&args, stride)?;
+        match &first {
+            None => first = Some((stride, kp, cloud)),
+            Some((s0, kp0, cloud0)) => {
+                // Keypoints are a k-means optimum, not unique (centres can slide along the rope),
+                // so they are compared by what they are for: the inertia of the first stride's
+                // cloud about each set, and its farthest point from the nearest keypoint.
+                let (i0, far0) = cover(cloud0, kp0);
+                let (i1, far1) = cover(cloud0, &kp);
+                println!(
+                    "stride {stride} vs {s0}: inertia of the stride-{s0} cloud {:+.2} %, farthest point from a keypoint {:.1} vs {:.1} mm",
+                    100.0 * (i1 / i0 - 1.0),
+                    far1 * 1e3,
+                    far0 * 1e3
+                );
+            }
+        }
+    }
+    for l in ratio_lines {
+        println!("{l}");
+    }
+    Ok(())
+}
+
+/// Σ squared distance of `cloud` to the nearest keypoint, and the largest such distance.
+fn cover(cloud: &[[f32; 3]], kp: &[[f32; 3]]) -> (f64, f64) {
+    let (mut inertia, mut far2) = (0.0f64, 0.0f64);
+    for p in cloud {
+        let d2 = kp
+            .iter()
+            .map(|q| (0..3).map(|k| (p[k] as f64 - q[k] as f64).powi(2)).sum::<f64>())
+            .fold(f64::INFINITY, f64::min);
+        inertia += d2;
+        far2 = far2.max(d2);
+    }
+    (inertia, far2.sqrt())
+}
+
+/// The synthetic frame at `stride`; returns its keypoints and rope cloud.
+fn frame_bench(args: &Args, stride: usize) -> anyhow::Result<(Vec<[f32; 3]>, Vec<[f32; 3]>)> {
+    let cfg = rt_config::PerceptionConfig { kmeans_n_init: args.n_init, pixel_stride: stride, ..Default::default() };
     let mut est = RopeEstimator::new(&cfg);
     // SAFETY: all-zero is a valid RgbdFrameV1 (plain data); 1.5 MB lives on the heap.
     let mut frame: Box<RgbdFrameV1> = unsafe { Box::new_zeroed().assume_init() };
@@ -215,16 +262,13 @@ fn main() -> anyhow::Result<()> {
             ht.saturating_record(t.total_ns.max(1));
         }
     }
-    let name = format!("frame({}p)", out.rope_point_count);
+    let name = format!("frame/{stride}({}p)", out.rope_point_count);
     row(&name, "ours segment", &hseg);
     row(&name, "ours dbscan", &hd);
     row(&name, "ours kmeans", &hk);
     row(&name, "ours svd", &hs);
     row(&name, "ours total", &ht);
-    for l in ratio_lines {
-        println!("{l}");
-    }
-    Ok(())
+    Ok((out.positions_base_m[..out.count as usize].to_vec(), est.cloud().to_vec()))
 }
 
 trait NInitLabel {

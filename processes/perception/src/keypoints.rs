@@ -47,6 +47,21 @@ impl ClusterParams {
     }
 }
 
+impl ClusterParams {
+    /// The point counts (`min_samples`, `min_cluster_points`) are configured per full-resolution
+    /// pixel, i.e. as densities; a cloud decimated by `pixel_stride` holds 1/stride² of the
+    /// points, so they are scaled down with it (rounded up) and a cluster means the same amount
+    /// of rope at any stride.
+    pub fn decimated(self, pixel_stride: usize) -> ClusterParams {
+        let a = (pixel_stride * pixel_stride).max(1);
+        ClusterParams {
+            min_samples: self.min_samples.div_ceil(a).max(1),
+            min_cluster_points: self.min_cluster_points.div_ceil(a).max(1),
+            ..self
+        }
+    }
+}
+
 /// The defaults of `[perception]` (one place for them: rt_config).
 impl Default for ClusterParams {
     fn default() -> Self {

@@ -71,7 +71,7 @@ impl RopeEstimator {
     pub fn new(cfg: &PerceptionConfig) -> RopeEstimator {
         RopeEstimator {
             seg: SegmentParams::from_config(cfg),
-            params: ClusterParams::from_config(cfg),
+            params: ClusterParams::from_config(cfg).decimated(cfg.pixel_stride),
             rays: RayTable::new(),
             cloud: Vec::with_capacity(cfg.max_points),
             clusterer: RopeClusterer::new(cfg.max_points),
@@ -392,6 +392,64 @@ mod tests {
             }
         }
         assert_eq!(estimate(&f, &cfg).status_code(), KeypointStatus::AllNoise);
+    }
+
+    fn cloud_at(f: &RgbdFrameV1, stride: usize) -> Vec<[f32; 3]> {
+        let cfg = PerceptionConfig { pixel_stride: stride, ..PerceptionConfig::default() };
+        let mut rays = RayTable::new();
+        rays.ensure(&f.intrinsics);
+        let mut cloud = Vec::with_capacity(cfg.max_points);
+        segment::segment(f, &rays, &SegmentParams::from_config(&cfg), &mut cloud);
+        cloud
+    }
+
+    #[test]
+    fn a_pixel_stride_keeps_exactly_the_top_left_pixel_of_each_block() {
+        for stride in [2usize, 4] {
+            let f = rope_frame(4);
+            // Reference: the full-resolution pass on a frame whose other pixels are table.
+            let mut only = rope_frame(4);
+            for i in 0..shared_types::IMAGE_PIXELS {
+                let (u, v) = (i % IMAGE_WIDTH_PX, i / IMAGE_WIDTH_PX);
+                if u % stride != 0 || v % stride != 0 {
+                    only.rgb[3 * i..3 * i + 3].copy_from_slice(&[180, 145, 100]);
+                }
+            }
+            let want = cloud_at(&only, 1);
+            let got = cloud_at(&f, stride);
+            let full = cloud_at(&f, 1).len() as f64;
+            let expect = full / (stride * stride) as f64;
+            assert!((want.len() as f64 - expect).abs() < 0.2 * expect, "stride {stride}: {} of {full}", want.len());
+            assert_eq!(got, want, "stride {stride}");
+        }
+    }
+
+    #[test]
+    fn keypoints_of_a_decimated_frame_fit_the_full_resolution_cloud_as_well() {
+        // Keypoints are one k-means optimum among several (centres slide along the rope), so
+        // they are compared by the inertia of the full-resolution cloud about them.
+        let inertia = |cloud: &[[f32; 3]], kp: &KeypointSetV1| -> f64 {
+            cloud
+                .iter()
+                .map(|p| {
+                    kp.positions_base_m[..kp.count as usize]
+                        .iter()
+                        .map(|q| (0..3).map(|k| (p[k] as f64 - q[k] as f64).powi(2)).sum::<f64>())
+                        .fold(f64::INFINITY, f64::min)
+                })
+                .sum()
+        };
+        for seed in 1..=4 {
+            let f = rope_frame(seed);
+            let full = cloud_at(&f, 1);
+            let at = |stride| estimate(&f, &PerceptionConfig { pixel_stride: stride, ..PerceptionConfig::default() });
+            let (k1, k2) = (at(1), at(2));
+            assert_eq!((k1.status_code(), k2.status_code()), (KeypointStatus::Valid, KeypointStatus::Valid));
+            assert_eq!(k2.count, 20);
+            assert!(k2.rope_point_count * 3 < k1.rope_point_count, "{} vs {}", k2.rope_point_count, k1.rope_point_count);
+            let (i1, i2) = (inertia(&full, &k1), inertia(&full, &k2));
+            assert!(i2 <= 1.01 * i1, "seed {seed}: inertia {i2} against {i1} at full resolution");
+        }
     }
 
     #[test]

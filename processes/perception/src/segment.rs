@@ -19,6 +19,8 @@ pub struct SegmentParams {
     pub table_z_m: f64,
     pub min_height_m: f64,
     pub max_height_m: f64,
+    /// Decimation: one pixel of every `pixel_stride`² block (its top-left) is tested, 1, 2 or 4.
+    pub pixel_stride: usize,
 }
 
 impl SegmentParams {
@@ -31,6 +33,7 @@ impl SegmentParams {
             table_z_m: c.table_z_m,
             min_height_m: c.min_height_m,
             max_height_m: c.max_height_m,
+            pixel_stride: c.pixel_stride,
         }
     }
 }
@@ -44,7 +47,7 @@ impl Default for SegmentParams {
 
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct SegmentSummary {
-    /// Pixels whose colour matched.
+    /// Pixels (of those the stride samples) whose colour matched.
     pub colour_pixels: u32,
     /// Of those, without a valid depth return.
     pub no_depth: u32,
@@ -157,12 +160,18 @@ pub fn segment(frame: &RgbdFrameV1, rays: &RayTable, p: &SegmentParams, cloud: &
     let (lo, hi) = (p.rope_rgb_min, p.rope_rgb_max);
     let (zlo, zhi) = (p.table_z_m + p.min_height_m, p.table_z_m + p.max_height_m);
     let thresholds = ColourRange::new(lo, hi);
-    const _: () = assert!(IMAGE_PIXELS % 16 == 0);
-    'blocks: for b in 0..IMAGE_PIXELS / 16 {
+    const _: () = assert!(IMAGE_WIDTH_PX % 16 == 0);
+    const BLOCKS_PER_ROW: usize = IMAGE_WIDTH_PX / 16;
+    // Rows the stride skips are never read; in a sampled row, the pixels whose column is a
+    // multiple of the stride (a block starts at a multiple of 16, so the mask is the same for
+    // every block). Validation keeps the stride in {1, 2, 4}; anything else is read as 1.
+    let stride = if matches!(p.pixel_stride, 2 | 4) { p.pixel_stride } else { 1 };
+    let keep = (0..16).filter(|j| j % stride == 0).fold(0u64, |m, j| m | 1 << (3 * j));
+    'blocks: for b in (0..IMAGE_HEIGHT_PX).step_by(stride).flat_map(|v| v * BLOCKS_PER_ROW..(v + 1) * BLOCKS_PER_ROW) {
         // Colour test for 16 pixels at once (most pixels are not rope); then only the rope
         // coloured ones, in order.
         let block: &[u8; 48] = frame.rgb[48 * b..48 * b + 48].try_into().unwrap_or(&[0; 48]);
-        let mut m = thresholds.mask16(block);
+        let mut m = thresholds.mask16(block) & keep;
         while m != 0 {
             let i = 16 * b + m.trailing_zeros() as usize / 3;
             m &= m - 1;

@@ -1,0 +1,111 @@
+//! `perception.pixel_stride = 2` on the simulated cell's own frames (the committed demonstration
+//! fixture, tests/fixtures/demos: wrist camera at the observation pose, ~0.9 m above the table):
+//! every frame still gives a valid set of 20 keypoints over the same clusters, and they fit the
+//! full-resolution rope cloud about as well as the full-resolution keypoints do.
+//!
+//! "About as well" is set by k-means itself: on these 14 frames the full-resolution keypoints
+//! from five other seeds have 0.98–1.03× the inertia of seed 0's (measured with this test), so
+//! the decimated ones must be within 1.05× on every frame and 1.02× on average (measured:
+//! 0.995–1.033×, mean 1.011×). A cluster lost to decimation costs far more (3.2× on
+//! episode_0001/step_003 when the cluster sizes were not scaled with the stride).
+
+use hitch_npy::npz::read_member;
+use hitch_perception::RopeEstimator;
+use rt_config::PerceptionConfig;
+use shared_types::{CameraIntrinsics, FrameMeta, KeypointSetV1, KeypointStatus, Pose, RgbdFrameV1};
+use std::path::{Path, PathBuf};
+
+fn fixture() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tests/fixtures/demos")
+}
+
+/// A number from the fixture's episode.json (`"key": value`, first occurrence).
+fn json_number(text: &str, key: &str) -> f64 {
+    let at = text.find(&format!("\"{key}\"")).unwrap_or_else(|| panic!("{key} missing")) + key.len() + 2;
+    let rest = text[at..].trim_start().trim_start_matches(':').trim_start();
+    let end = rest.find(|c: char| !(c.is_ascii_digit() || c == '.' || c == '-' || c == 'e' || c == 'E' || c == '+')).unwrap_or(rest.len());
+    rest[..end].parse().unwrap_or_else(|e| panic!("{key}: {e}"))
+}
+
+fn load(step: &Path, meta_json: &str) -> Box<RgbdFrameV1> {
+    let rgb = read_member::<u8>(step, "rgb").unwrap();
+    let depth = read_member::<u16>(step, "depth").unwrap();
+    let m = read_member::<f64>(step, "base_from_camera").unwrap();
+    let t = &m.data;
+    let pose = Pose {
+        rotation: [[t[0], t[1], t[2]], [t[4], t[5], t[6]], [t[8], t[9], t[10]]],
+        translation_m: [t[3], t[7], t[11]],
+    };
+    let meta = FrameMeta {
+        t_capture_ns: 1,
+        t_device_ns: 1,
+        depth_unit_m: json_number(meta_json, "depth_unit_m") as f32,
+        flags: RgbdFrameV1::FLAG_POSE_VALID,
+        intrinsics: CameraIntrinsics {
+            fx_px: json_number(meta_json, "fx_px") as f32,
+            fy_px: json_number(meta_json, "fy_px") as f32,
+            cx_px: json_number(meta_json, "cx_px") as f32,
+            cy_px: json_number(meta_json, "cy_px") as f32,
+            ..Default::default()
+        },
+        base_from_camera: pose,
+    };
+    // SAFETY: all-zero is a valid RgbdFrameV1 (plain data).
+    let mut f: Box<RgbdFrameV1> = unsafe { Box::new_zeroed().assume_init() };
+    let dst = unsafe { &mut *(f.as_mut() as *mut RgbdFrameV1 as *mut core::mem::MaybeUninit<RgbdFrameV1>) };
+    RgbdFrameV1::write_into(dst, &meta, &rgb.data, &depth.data).unwrap();
+    f
+}
+
+fn inertia(cloud: &[[f32; 3]], kp: &KeypointSetV1) -> f64 {
+    cloud
+        .iter()
+        .map(|p| {
+            kp.positions_base_m[..kp.count as usize]
+                .iter()
+                .map(|q| (0..3).map(|k| (p[k] as f64 - q[k] as f64).powi(2)).sum::<f64>())
+                .fold(f64::INFINITY, f64::min)
+        })
+        .sum()
+}
+
+#[test]
+fn decimated_sim_frames_give_keypoints_that_fit_the_full_resolution_cloud() {
+    let mut full = RopeEstimator::new(&PerceptionConfig { pixel_stride: 1, ..PerceptionConfig::default() });
+    let mut half = RopeEstimator::new(&PerceptionConfig { pixel_stride: 2, ..PerceptionConfig::default() });
+    let mut frames = 0;
+    let (mut worst, mut sum) = (0.0f64, 0.0f64);
+    for ep in ["episode_0000", "episode_0001"] {
+        let dir = fixture().join(ep);
+        let meta = std::fs::read_to_string(dir.join("episode.json")).unwrap();
+        let mut steps: Vec<PathBuf> = std::fs::read_dir(&dir)
+            .unwrap()
+            .flatten()
+            .map(|e| e.path())
+            .filter(|p| p.extension().is_some_and(|x| x == "npz"))
+            .collect();
+        steps.sort();
+        for step in steps {
+            let f = load(&step, &meta);
+            // SAFETY: all-zero is a valid KeypointSetV1.
+            let (mut k1, mut k2): (Box<KeypointSetV1>, Box<KeypointSetV1>) =
+                unsafe { (Box::new_zeroed().assume_init(), Box::new_zeroed().assume_init()) };
+            full.estimate(&f, &mut k1);
+            half.estimate(&f, &mut k2);
+            let name = step.display();
+            assert_eq!(k1.status_code(), KeypointStatus::Valid, "{name}: {}", k1.detail);
+            assert_eq!(k2.status_code(), KeypointStatus::Valid, "{name}: {}", k2.detail);
+            assert_eq!(k2.count, 20, "{name}");
+            assert!(4 * k2.rope_point_count < 5 * (k1.rope_point_count / 4), "{name}: {} of {}", k2.rope_point_count, k1.rope_point_count);
+            let ratio = inertia(full.cloud(), &k2) / inertia(full.cloud(), &k1);
+            eprintln!("{name}: {} → {} points, clusters {} → {}, inertia ratio {ratio:.4}", k1.rope_point_count, k2.rope_point_count, k1.cluster_count, k2.cluster_count);
+            assert_eq!(k2.cluster_count, k1.cluster_count, "{name}: clusters");
+            worst = worst.max(ratio);
+            sum += ratio;
+            frames += 1;
+        }
+    }
+    assert!(frames >= 10, "{frames} fixture frames");
+    let mean = sum / frames as f64;
+    assert!(worst <= 1.05 && mean <= 1.02, "decimated keypoints' inertia on the full cloud: worst {worst:.4}×, mean {mean:.4}×");
+}
