@@ -453,6 +453,29 @@ mod tests {
     }
 
     #[test]
+    fn a_small_cluster_survives_decimation() {
+        // A separate 8×8 px piece of rope (64 points at full resolution, 16 at stride 2) far
+        // from the rope: above min_cluster_points (30) at full resolution, so it must be kept at
+        // stride 2 too, where the threshold is a density (30 / 4 → 8), not a count.
+        let mut f = rope_frame(1);
+        let rope_depth = f.depth[(0..shared_types::IMAGE_PIXELS).find(|&i| f.rgb[3 * i + 2] == 210).unwrap()];
+        for v in 20..28 {
+            for u in 600..608 {
+                let i = v * IMAGE_WIDTH_PX + u;
+                f.rgb[3 * i..3 * i + 3].copy_from_slice(&[40, 90, 210]);
+                f.depth[i] = rope_depth;
+            }
+        }
+        for stride in [1usize, 2] {
+            let out = estimate(&f, &PerceptionConfig { pixel_stride: stride, ..PerceptionConfig::default() });
+            assert_eq!(out.status_code(), KeypointStatus::Valid, "stride {stride}: {}", out.detail);
+            assert_eq!((out.cluster_count, out.count), (2, 20), "stride {stride}");
+            let on_piece = out.pixel_uv[..20].iter().filter(|uv| uv[0] > 590.0 && uv[1] < 40.0).count();
+            assert!(on_piece >= 1, "stride {stride}: no keypoint on the small piece");
+        }
+    }
+
+    #[test]
     fn after_a_bad_frame_the_next_good_frame_is_served_fresh() {
         let cfg = PerceptionConfig::default();
         let mut e = RopeEstimator::new(&cfg);

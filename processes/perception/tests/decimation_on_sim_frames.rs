@@ -4,10 +4,11 @@
 //! full-resolution rope cloud about as well as the full-resolution keypoints do.
 //!
 //! "About as well" is set by k-means itself: on these 14 frames the full-resolution keypoints
-//! from five other seeds have 0.98–1.03× the inertia of seed 0's (measured with this test), so
+//! from five other seeds have 0.980–1.027× the inertia of seed 0's (measured with this test), so
 //! the decimated ones must be within 1.05× on every frame and 1.02× on average (measured:
-//! 0.995–1.033×, mean 1.011×). A cluster lost to decimation costs far more (3.2× on
-//! episode_0001/step_003 when the cluster sizes were not scaled with the stride).
+//! 0.987–1.027×, mean 1.006×). A cluster lost to decimation costs far more: 3.2× on a frame of
+//! the previous fixture when the cluster sizes were not scaled with the stride (the unit test
+//! `a_small_cluster_survives_decimation` pins that scaling).
 
 use hitch_npy::npz::read_member;
 use hitch_perception::RopeEstimator;
