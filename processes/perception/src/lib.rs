@@ -6,7 +6,8 @@
 //! the frame's `seq` and capture time: valid, or invalid with the reason (bad frame, no rope,
 //! too few rope points, all noise, over capacity) and no keypoints — never a stale set.
 //!
-//! With `publish_cloud = true` the base-frame rope cloud of every valid frame goes out as a slice
+//! With `publish_cloud = true` the base-frame rope cloud (decimated by `pixel_stride`, as the
+//! stages see it) of every valid frame goes out as a slice
 //! on `robohitch/perception/rope_cloud` (header: frame seq, capture time, point count).
 //!
 //! Only the newest frame is processed when several are waiting (a stale frame is worth less than

@@ -6,7 +6,9 @@
 //! camera pose at capture (wrist camera: TCP pose ∘ hand-eye), it lies between `min_height_m` and
 //! `max_height_m` above the calibrated table plane z = `table_z_m`. The height test removes the
 //! table (and anything rope-coloured on it); the colour test removes the pole, gripper and
-//! background.
+//! background. With `pixel_stride` s > 1 only the top-left pixel of each s × s block is tested
+//! (rows the stride skips are never read): the rope is 6–10 px wide at the working distances,
+//! far denser than 20 keypoints need, and every later stage costs in proportion to the points.
 
 use shared_types::{CameraIntrinsics, Pose, RgbdFrameV1, IMAGE_HEIGHT_PX, IMAGE_PIXELS, IMAGE_WIDTH_PX};
 
