@@ -9,7 +9,7 @@
 use anyhow::Context as _;
 use clap::Parser;
 use hdrhistogram::Histogram;
-use hitch_perception::keypoints::{ClusterParams, Keypoints, RopeClusterer};
+use hitch_perception::keypoints::{cover, ClusterParams, Keypoints, RopeClusterer};
 use hitch_perception::RopeEstimator;
 use hitch_telemetry::{fmt_ns, summarize};
 use shared_types::{KeypointSetV1, RgbdFrameV1, IMAGE_PIXELS};
@@ -209,20 +209,6 @@ fn main() -> anyhow::Result<()> {
         println!("{l}");
     }
     Ok(())
-}
-
-/// Σ squared distance of `cloud` to the nearest keypoint, and the largest such distance.
-fn cover(cloud: &[[f32; 3]], kp: &[[f32; 3]]) -> (f64, f64) {
-    let (mut inertia, mut far2) = (0.0f64, 0.0f64);
-    for p in cloud {
-        let d2 = kp
-            .iter()
-            .map(|q| (0..3).map(|k| (p[k] as f64 - q[k] as f64).powi(2)).sum::<f64>())
-            .fold(f64::INFINITY, f64::min);
-        inertia += d2;
-        far2 = far2.max(d2);
-    }
-    (inertia, far2.sqrt())
 }
 
 /// The synthetic frame at `stride`; returns its keypoints and rope cloud.

@@ -123,6 +123,22 @@ impl Keypoints {
     }
 }
 
+/// How well keypoints cover a cloud: Σ over the points of the squared distance to the nearest
+/// keypoint (the k-means inertia of the cloud about them, whatever their clusters), and the
+/// largest such distance, m. A diagnostic (benchmarks, tests), not on the hot path.
+pub fn cover(cloud: &[[f32; 3]], keypoints: &[[f32; 3]]) -> (f64, f64) {
+    let (mut inertia, mut far2) = (0.0f64, 0.0f64);
+    for p in cloud {
+        let d2 = keypoints
+            .iter()
+            .map(|q| (0..3).map(|k| (p[k] as f64 - q[k] as f64).powi(2)).sum::<f64>())
+            .fold(f64::INFINITY, f64::min);
+        inertia += d2;
+        far2 = far2.max(d2);
+    }
+    (inertia, far2.sqrt())
+}
+
 /// Gripper yaw about +z that closes the jaws across a rope running along `axis` (x-y plane of
 /// the frame the axis is in), wrapped to [−π/2, π/2].
 pub fn grasp_yaw(axis: &[f64; 3]) -> f64 {

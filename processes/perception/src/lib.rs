@@ -429,17 +429,7 @@ mod tests {
     fn keypoints_of_a_decimated_frame_fit_the_full_resolution_cloud_as_well() {
         // Keypoints are one k-means optimum among several (centres slide along the rope), so
         // they are compared by the inertia of the full-resolution cloud about them.
-        let inertia = |cloud: &[[f32; 3]], kp: &KeypointSetV1| -> f64 {
-            cloud
-                .iter()
-                .map(|p| {
-                    kp.positions_base_m[..kp.count as usize]
-                        .iter()
-                        .map(|q| (0..3).map(|k| (p[k] as f64 - q[k] as f64).powi(2)).sum::<f64>())
-                        .fold(f64::INFINITY, f64::min)
-                })
-                .sum()
-        };
+        let inertia = |cloud: &[[f32; 3]], kp: &KeypointSetV1| keypoints::cover(cloud, &kp.positions_base_m[..kp.count as usize]).0;
         for seed in 1..=4 {
             let f = rope_frame(seed);
             let full = cloud_at(&f, 1);

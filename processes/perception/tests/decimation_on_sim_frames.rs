@@ -11,6 +11,7 @@
 //! `a_small_cluster_survives_decimation` pins that scaling).
 
 use hitch_npy::npz::read_member;
+use hitch_perception::keypoints::cover;
 use hitch_perception::RopeEstimator;
 use rt_config::PerceptionConfig;
 use shared_types::{CameraIntrinsics, FrameMeta, KeypointSetV1, KeypointStatus, Pose, RgbdFrameV1};
@@ -59,15 +60,7 @@ fn load(step: &Path, meta_json: &str) -> Box<RgbdFrameV1> {
 }
 
 fn inertia(cloud: &[[f32; 3]], kp: &KeypointSetV1) -> f64 {
-    cloud
-        .iter()
-        .map(|p| {
-            kp.positions_base_m[..kp.count as usize]
-                .iter()
-                .map(|q| (0..3).map(|k| (p[k] as f64 - q[k] as f64).powi(2)).sum::<f64>())
-                .fold(f64::INFINITY, f64::min)
-        })
-        .sum()
+    cover(cloud, &kp.positions_base_m[..kp.count as usize]).0
 }
 
 #[test]
