@@ -65,7 +65,10 @@ enum Cmd {
     },
     /// Merge the latency histograms of a run directory and print p50/p90/p99/p99.9/max.
     Latency { dir: PathBuf },
-    /// DBSCAN (+ K-means keypoints and SVD axes) on an N×3 float32 .npy cloud in metres.
+    /// DBSCAN (+ K-means keypoints and SVD axes) on an N×3 float32 .npy cloud in metres, as
+    /// given: the defaults are perception's at full resolution. For a cloud perception published
+    /// at `pixel_stride = 2` (`rope_cloud`), pass --min-samples 3 --min-cluster-points 8 to
+    /// cluster it as perception did.
     Cluster {
         #[arg(long)]
         cloud: PathBuf,

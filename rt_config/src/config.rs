@@ -238,10 +238,11 @@ pub struct PerceptionConfig {
     pub min_height_m: f64,
     pub max_height_m: f64,
     /// Decimation before segmentation: one pixel of each `pixel_stride` × `pixel_stride` block
-    /// (1 = every pixel; 2 or 4). A 10 mm rope at 0.6 m is ~10 px wide, so stride 2 still puts
-    /// ~25 points on every 10 mm of rope, against the 10 DBSCAN needs within 15 mm.
+    /// (1 = every pixel, or 2). A 10 mm rope is 6–10 px wide at 0.9–0.6 m, so stride 2 still
+    /// puts 9–25 points on every 10 mm of rope. `dbscan_min_samples` and `min_cluster_points`
+    /// are full-resolution densities: perception divides them by stride² (rounded up).
     pub pixel_stride: usize,
-    /// Most rope points per frame; a frame with more is answered "over capacity".
+    /// Most rope points per frame (after decimation); a frame with more is answered "over capacity".
     pub max_points: usize,
     pub dbscan_eps_m: f64,
     pub dbscan_min_samples: usize,
@@ -704,8 +705,8 @@ impl Config {
         if !(pc.table_z_m.is_finite() && pc.min_height_m.is_finite() && pc.max_height_m.is_finite() && pc.max_height_m > pc.min_height_m) {
             return err("perception.max_height_m", "need finite heights with min_height_m < max_height_m".into());
         }
-        if !matches!(pc.pixel_stride, 1 | 2 | 4) {
-            return err("perception.pixel_stride", format!("{} is not 1, 2 or 4", pc.pixel_stride));
+        if !matches!(pc.pixel_stride, 1 | 2) {
+            return err("perception.pixel_stride", format!("{} is not 1 or 2", pc.pixel_stride));
         }
         in_range("perception.max_points", pc.max_points as u64, 100, 1 << 20)?;
         if !(pc.dbscan_eps_m.is_finite() && (0.001..=0.2).contains(&pc.dbscan_eps_m)) {
@@ -953,7 +954,7 @@ rate_hz = 500
         assert!(parse(&GOOD.replace("rate_hz = 500", "rate_hz = 125\nclock = \"timer\"")).is_ok());
         let bad = format!("{GOOD}\n[servo.rt]\npriority = 120\n").replace("[servo]\nrate_hz = 500\n", "");
         assert_eq!(parse(&bad).unwrap_err().key(), Some("servo.rt.priority"));
-        for (stride, ok) in [(1, true), (2, true), (3, false), (4, true), (0, false), (8, false)] {
+        for (stride, ok) in [(1, true), (2, true), (3, false), (4, false), (0, false)] {
             let with = format!("{GOOD}\n[perception]\npixel_stride = {stride}\n");
             let r = parse(&with);
             assert_eq!(r.is_ok(), ok, "pixel_stride {stride}");

@@ -39,7 +39,7 @@ struct Args {
     /// Profile aid: run only the synthetic 640×480 frame.
     #[arg(long)]
     only_frame: bool,
-    /// Pixel strides the frame is run at (`perception.pixel_stride`), side by side.
+    /// Pixel strides the frame is run at (`perception.pixel_stride`: 1 or 2), side by side.
     #[arg(long, value_delimiter = ',', default_value = "1,2")]
     strides: Vec<usize>,
 }
@@ -102,6 +102,9 @@ fn peers(args: &Args, cloud: &Path, labels: &Path, kmeans: &str) -> anyhow::Resu
 
 fn main() -> anyhow::Result<()> {
     let args = Args::parse();
+    if let Some(s) = args.strides.iter().find(|&&s| !matches!(s, 1 | 2)) {
+        anyhow::bail!("--strides: {s} is not 1 or 2 (perception.pixel_stride)");
+    }
     pin_one_core();
     let params = ClusterParams { kmeans_n_init: args.n_init, ..ClusterParams::default() };
     if let Some(name) = &args.only_dbscan {

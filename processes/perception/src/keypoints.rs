@@ -53,7 +53,8 @@ impl ClusterParams {
     /// points, so they are scaled down with it (rounded up) and a cluster means the same amount
     /// of rope at any stride.
     pub fn decimated(self, pixel_stride: usize) -> ClusterParams {
-        let a = (pixel_stride * pixel_stride).max(1);
+        let s = crate::segment::effective_stride(pixel_stride);
+        let a = s * s;
         ClusterParams {
             min_samples: self.min_samples.div_ceil(a).max(1),
             min_cluster_points: self.min_cluster_points.div_ceil(a).max(1),
@@ -62,7 +63,9 @@ impl ClusterParams {
     }
 }
 
-/// The defaults of `[perception]` (one place for them: rt_config).
+/// The defaults of `[perception]` (one place for them: rt_config), at full resolution: what a
+/// cloud given as is (`hitch cluster`, the shared clouds) is clustered with. Perception itself
+/// uses them [`decimated`](ClusterParams::decimated) by its `pixel_stride`.
 impl Default for ClusterParams {
     fn default() -> Self {
         ClusterParams::from_config(&rt_config::PerceptionConfig::default())

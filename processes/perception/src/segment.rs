@@ -21,7 +21,8 @@ pub struct SegmentParams {
     pub table_z_m: f64,
     pub min_height_m: f64,
     pub max_height_m: f64,
-    /// Decimation: one pixel of every `pixel_stride`² block (its top-left) is tested, 1, 2 or 4.
+    /// Decimation: one pixel of every `pixel_stride`² block (its top-left) is tested, 1 or 2
+    /// ([`effective_stride`]).
     pub pixel_stride: usize,
 }
 
@@ -150,6 +151,18 @@ pub fn to_camera(pose: &Pose, p: [f64; 3]) -> [f64; 3] {
     ]
 }
 
+/// The stride segmentation uses for a configured one: 1 or 2, anything else (which validation
+/// refuses) read as 1. The cluster sizes are scaled with the same value
+/// ([`crate::keypoints::ClusterParams::decimated`]). Not 4: a quarter of `min_samples` = 10 is 1,
+/// which would make every point core and let two speckles form a cluster.
+pub fn effective_stride(pixel_stride: usize) -> usize {
+    if pixel_stride == 2 {
+        2
+    } else {
+        1
+    }
+}
+
 /// Segments `frame` into `cloud` (cleared first; never grows past its capacity).
 pub fn segment(frame: &RgbdFrameV1, rays: &RayTable, p: &SegmentParams, cloud: &mut Vec<[f32; 3]>) -> SegmentSummary {
     cloud.clear();
@@ -166,8 +179,8 @@ pub fn segment(frame: &RgbdFrameV1, rays: &RayTable, p: &SegmentParams, cloud: &
     const BLOCKS_PER_ROW: usize = IMAGE_WIDTH_PX / 16;
     // Rows the stride skips are never read; in a sampled row, the pixels whose column is a
     // multiple of the stride (a block starts at a multiple of 16, so the mask is the same for
-    // every block). Validation keeps the stride in {1, 2, 4}; anything else is read as 1.
-    let stride = if matches!(p.pixel_stride, 2 | 4) { p.pixel_stride } else { 1 };
+    // every block).
+    let stride = effective_stride(p.pixel_stride);
     let keep = (0..16).filter(|j| j % stride == 0).fold(0u64, |m, j| m | 1 << (3 * j));
     'blocks: for b in (0..IMAGE_HEIGHT_PX).step_by(stride).flat_map(|v| v * BLOCKS_PER_ROW..(v + 1) * BLOCKS_PER_ROW) {
         // Colour test for 16 pixels at once (most pixels are not rope); then only the rope

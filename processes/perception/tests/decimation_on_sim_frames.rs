@@ -90,7 +90,8 @@ fn decimated_sim_frames_give_keypoints_that_fit_the_full_resolution_cloud() {
             assert_eq!(k1.status_code(), KeypointStatus::Valid, "{name}: {}", k1.detail);
             assert_eq!(k2.status_code(), KeypointStatus::Valid, "{name}: {}", k2.detail);
             assert_eq!(k2.count, 20, "{name}");
-            assert!(4 * k2.rope_point_count < 5 * (k1.rope_point_count / 4), "{name}: {} of {}", k2.rope_point_count, k1.rope_point_count);
+            let quarter = k1.rope_point_count as f64 / 4.0;
+            assert!((k2.rope_point_count as f64 - quarter).abs() < 0.2 * quarter, "{name}: {} of {}", k2.rope_point_count, k1.rope_point_count);
             let ratio = inertia(full.cloud(), &k2) / inertia(full.cloud(), &k1);
             eprintln!("{name}: {} → {} points, clusters {} → {}, inertia ratio {ratio:.4}", k1.rope_point_count, k2.rope_point_count, k1.cluster_count, k2.cluster_count);
             assert_eq!(k2.cluster_count, k1.cluster_count, "{name}: clusters");
