@@ -381,7 +381,21 @@ impl Dbscan {
                 reach = cell.len as usize;
             }
             if base < min_samples {
-                for t in s..e {
+                // Outwards from the cell's own place in its (grid-ordered) list: the cells next
+                // to it there share its x column, so the nearest come first and an all-core
+                // cell usually reaches min_samples after a few box tests. The order changes no
+                // decision (counts are sums).
+                let f = self.nbr_fwd[ci] as usize;
+                let (mut back, mut fwd, mut take_fwd) = (f, f, true);
+                while back > s || fwd < e {
+                    let t = if (take_fwd && fwd < e) || back == s {
+                        fwd += 1;
+                        fwd - 1
+                    } else {
+                        back -= 1;
+                        back
+                    };
+                    take_fwd = !take_fwd;
                     let nc = self.nbr[t];
                     let other = &self.cells[nc as usize];
                     let (dmin, dmax) = box_box_d2(&cell.lo, &cell.hi, &other.lo, &other.hi);
