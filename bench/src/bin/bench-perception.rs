@@ -186,8 +186,8 @@ fn main() -> anyhow::Result<()> {
     }
 
     // A whole 640×480 frame: segmentation → cloud → keypoints + axes, at each pixel stride (1 =
-    // every pixel; `perception.pixel_stride`), with how far each stride's keypoints lie from the
-    // full-resolution ones.
+    // every pixel; `perception.pixel_stride`), each later stride's keypoints judged on the first
+    // stride's cloud.
     let mut first: Option<(usize, Vec<[f32; 3]>, Vec<[f32; 3]>)> = None;
     for &stride in &args.strides {
         let (kp, cloud) = frame_bench(&args, stride)?;

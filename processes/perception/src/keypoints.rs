@@ -45,9 +45,7 @@ impl ClusterParams {
             svd_radius_m: c.svd_radius_m,
         }
     }
-}
 
-impl ClusterParams {
     /// The point counts (`min_samples`, `min_cluster_points`) are configured per full-resolution
     /// pixel, i.e. as densities; a cloud decimated by `pixel_stride` holds 1/stride² of the
     /// points, so they are scaled down with it (rounded up) and a cluster means the same amount

@@ -412,23 +412,22 @@ mod tests {
 
     #[test]
     fn a_pixel_stride_keeps_exactly_the_top_left_pixel_of_each_block() {
-        for stride in [2usize] {
-            let f = rope_frame(4);
-            // Reference: the full-resolution pass on a frame whose other pixels are table.
-            let mut only = rope_frame(4);
-            for i in 0..shared_types::IMAGE_PIXELS {
-                let (u, v) = (i % IMAGE_WIDTH_PX, i / IMAGE_WIDTH_PX);
-                if u % stride != 0 || v % stride != 0 {
-                    only.rgb[3 * i..3 * i + 3].copy_from_slice(&[180, 145, 100]);
-                }
+        let stride = 2usize;
+        let f = rope_frame(4);
+        // Reference: the full-resolution pass on a frame whose other pixels are table.
+        let mut only = rope_frame(4);
+        for i in 0..shared_types::IMAGE_PIXELS {
+            let (u, v) = (i % IMAGE_WIDTH_PX, i / IMAGE_WIDTH_PX);
+            if u % stride != 0 || v % stride != 0 {
+                only.rgb[3 * i..3 * i + 3].copy_from_slice(&[180, 145, 100]);
             }
-            let want = cloud_at(&only, 1);
-            let got = cloud_at(&f, stride);
-            let full = cloud_at(&f, 1).len() as f64;
-            let expect = full / (stride * stride) as f64;
-            assert!((want.len() as f64 - expect).abs() < 0.2 * expect, "stride {stride}: {} of {full}", want.len());
-            assert_eq!(got, want, "stride {stride}");
         }
+        let want = cloud_at(&only, 1);
+        let got = cloud_at(&f, stride);
+        let full = cloud_at(&f, 1).len() as f64;
+        let expect = full / (stride * stride) as f64;
+        assert!((want.len() as f64 - expect).abs() < 0.2 * expect, "stride {stride}: {} of {full}", want.len());
+        assert_eq!(got, want, "stride {stride}");
     }
 
     #[test]
