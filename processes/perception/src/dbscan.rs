@@ -87,13 +87,14 @@ pub struct Dbscan {
     ins_count: Vec<u32>,
     ins_slot: Vec<u32>,
     order: Vec<u32>,
-    rank: Vec<u32>,
     cursor: Vec<u32>,
     cells: Vec<Cell>,
     core_box: Vec<CoreBox>,
     /// Per cell, its number of core points.
     core_count: Vec<u32>,
     parent: Vec<u32>,
+    /// Cell pairs whose core boxes straddle eps, decided after the other unions.
+    pending: Vec<(u32, u32)>,
     cell_label: Vec<i32>,
     /// Per cell in insertion order: its cluster when all its points are core, else `MIXED`.
     ins_label: Vec<i32>,
@@ -164,12 +165,12 @@ impl Dbscan {
             ins_count: Vec::with_capacity(capacity),
             ins_slot: Vec::with_capacity(capacity),
             order: Vec::with_capacity(capacity),
-            rank: Vec::with_capacity(capacity),
             cursor: Vec::with_capacity(capacity),
             cells: Vec::with_capacity(capacity),
             core_box: Vec::with_capacity(capacity),
             core_count: Vec::with_capacity(capacity),
             parent: Vec::with_capacity(capacity),
+            pending: Vec::with_capacity(capacity.max(64)),
             cell_label: Vec::with_capacity(capacity),
             ins_label: Vec::with_capacity(capacity),
             table_key: vec![EMPTY; table],
@@ -186,6 +187,12 @@ impl Dbscan {
 
     pub fn capacity(&self) -> usize {
         self.capacity
+    }
+
+    /// Test aid: room for only `pairs` deferred cell pairs (the rest are decided at once).
+    #[cfg(test)]
+    fn limit_pending(&mut self, pairs: usize) {
+        self.pending = Vec::with_capacity(pairs);
     }
 
     /// Cell index of `key` (inserting it with a zero count if new).
@@ -312,13 +319,12 @@ impl Dbscan {
         self.order.extend(0..ncells as u32);
         let keys = &self.ins_key;
         self.order.sort_unstable_by_key(|&c| keys[c as usize]);
-        self.rank.clear();
-        self.rank.resize(ncells, 0);
+        // Per cell in insertion order (as `cell_of`): its next slot in grid order.
         self.cursor.clear();
+        self.cursor.resize(ncells, 0);
         let mut acc = 0u32;
         for (new, &old) in self.order.iter().enumerate() {
             let old = old as usize;
-            self.rank[old] = new as u32;
             self.table_val[self.ins_slot[old] as usize] = new as u32;
             let len = self.ins_count[old];
             self.cells.push(Cell {
@@ -328,12 +334,12 @@ impl Dbscan {
                 lo: [f64::INFINITY; 3],
                 hi: [f64::NEG_INFINITY; 3],
             });
-            self.cursor.push(acc);
+            self.cursor[old] = acc;
             acc += len;
         }
         // Pass 2: points grouped by cell, in f64.
         for i in 0..n {
-            let c = self.rank[self.cell_of[i] as usize] as usize;
+            let c = self.cell_of[i] as usize;
             let slot = self.cursor[c] as usize;
             self.cursor[c] += 1;
             self.sorted[slot] = i as u32;
@@ -473,6 +479,7 @@ impl Dbscan {
         // lower cell (its list's forward part).
         self.parent.clear();
         self.parent.extend(0..ncells as u32);
+        self.pending.clear();
         for ci in 0..ncells {
             if self.core_count[ci] == 0 {
                 continue;
@@ -485,12 +492,24 @@ impl Dbscan {
                 if self.core_count[nc] == 0 {
                     continue;
                 }
+                // Most entries are already in ci's set, usually one hop away: a parent load
+                // decides them; the rest are pointed straight at the root once found.
+                if self.parent[nc] == ra {
+                    continue;
+                }
                 let rb = find(&mut self.parent, nc as u32);
                 if ra == rb {
+                    self.parent[nc] = ra;
                     continue;
                 }
                 let touch = match self.boxes_touch(ci, nc, eps2) {
                     Some(t) => t,
+                    // Boxes straddling eps need point tests, but by the end most such pairs are
+                    // joined through other cells: decided after the box-decided unions.
+                    None if self.pending.len() < self.pending.capacity() => {
+                        self.pending.push((ci as u32, nc as u32));
+                        false
+                    }
                     None => self.cells_touch(ci, nc, eps2),
                 };
                 if touch {
@@ -498,6 +517,15 @@ impl Dbscan {
                     self.parent[hi_r as usize] = lo_r;
                     ra = lo_r;
                 }
+            }
+        }
+        // Components do not depend on the order of unions.
+        for k in 0..self.pending.len() {
+            let (a, b) = self.pending[k];
+            let (ra, rb) = (find(&mut self.parent, a), find(&mut self.parent, b));
+            if ra != rb && self.cells_touch(a as usize, b as usize, eps2) {
+                let (lo_r, hi_r) = if ra < rb { (ra, rb) } else { (rb, ra) };
+                self.parent[hi_r as usize] = lo_r;
             }
         }
 
@@ -965,6 +993,32 @@ mod tests {
         }
         // The case is exercised: most clouds split into several clusters.
         assert!(multi >= 50, "only {multi} clouds had three or more clusters");
+    }
+
+    /// Straddling pairs decided at once (the deferral list full) or late give one partition.
+    #[test]
+    fn deferred_and_immediate_straddling_pairs_give_the_same_clusters() {
+        for seed in 0..40u64 {
+            let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+            let mut r = || {
+                s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                ((s >> 33) as f32) / (1u64 << 31) as f32
+            };
+            let pts: Vec<[f32; 3]> = (0..500).map(|_| [r() * 0.1, r() * 0.1, r() * 0.03]).collect();
+            let (rc, rl) = reference(&pts, 0.01, 5);
+            for limit in [0, 3, 1000] {
+                let mut db = Dbscan::new(1000);
+                db.limit_pending(limit);
+                let (mut l, mut c) = (vec![0; pts.len()], vec![false; pts.len()]);
+                db.run(&pts, 0.01, 5, &mut l, &mut c).unwrap();
+                assert_eq!(c, rc, "core mismatch seed {seed} limit {limit}");
+                assert!(same_partition(&l, &rl), "partition mismatch seed {seed} limit {limit}");
+                if limit == 3 {
+                    // The list filled: both paths ran in this cloud.
+                    assert_eq!(db.pending.len(), 3, "seed {seed}: fewer than 3 straddling pairs");
+                }
+            }
+        }
     }
 
     #[test]
