@@ -487,17 +487,17 @@ pub struct SliceSubscriber<T: ZeroCopySend + Copy + fmt::Debug + 'static, H: Mes
     listener: Listener<ipc::Service>,
 }
 
+/// The publish–subscribe and event services of one slice topic.
+type SlicePorts<T, H> = (
+    iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, [T], H>,
+    iceoryx2::service::port_factory::event::PortFactory<ipc::Service>,
+);
+
 impl Bus {
     fn open_slice_service<T: ZeroCopySend + Copy + fmt::Debug + 'static, H: Message + Default>(
         &self,
         topic: &str,
-    ) -> Result<
-        (
-            iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, [T], H>,
-            iceoryx2::service::port_factory::event::PortFactory<ipc::Service>,
-        ),
-        TopicOpenError,
-    > {
+    ) -> Result<SlicePorts<T, H>, TopicOpenError> {
         let name = Self::service_name(topic)?;
         // SAFETY: reads the type name the derive generated (no other effect).
         self.check_existing_type(&name, topic, unsafe { <T as ZeroCopySend>::type_name() })?;

@@ -473,7 +473,7 @@ fn begin(out: &mut Vec<u8>) -> usize {
     start
 }
 
-fn finish(out: &mut Vec<u8>, start: usize, ty: u8) {
+fn finish(out: &mut [u8], start: usize, ty: u8) {
     // Oversized payloads cannot be framed; callers keep names/recipes far below 64 KiB, and a
     // truncated size would desynchronise the stream, so clamp loudly in debug builds.
     let len = out.len() - start;

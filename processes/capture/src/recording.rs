@@ -235,7 +235,7 @@ pub fn read_manifest(dir: &Path) -> Result<Manifest, RecordingError> {
     if m.width_px as usize != IMAGE_WIDTH_PX || m.height_px as usize != IMAGE_HEIGHT_PX {
         return bad(format!("{}×{} frames; the bus carries {IMAGE_WIDTH_PX}×{IMAGE_HEIGHT_PX}", m.width_px, m.height_px));
     }
-    if !(m.depth_unit_m.is_finite() && m.depth_unit_m > 0.0) || !CameraIntrinsics::from(&m.intrinsics).is_valid() {
+    if !(m.depth_unit_m.is_finite() && m.depth_unit_m > 0.0 && CameraIntrinsics::from(&m.intrinsics).is_valid()) {
         return bad("depth unit or intrinsics are not valid".into());
     }
     if m.frame_count == 0 {

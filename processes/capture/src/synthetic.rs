@@ -35,6 +35,9 @@ pub fn base_from_camera() -> Pose {
 use rt_config::rng::SplitMix64 as Rng;
 
 /// Rope centreline (base frame, on the table) for frame `k` of a sequence with `seed`.
+// The rounded 6.28 and 3.14 are part of the frame's definition: the exact constants would move
+// every synthetic frame the benchmarks and tests were measured on.
+#[allow(clippy::approx_constant)]
 pub fn centreline(seed: u64, k: usize) -> Vec<[f64; 3]> {
     let mut rng = Rng::new(seed);
     let (a1, a2) = (0.10 + 0.05 * rng.uniform(), 0.03 + 0.03 * rng.uniform());
