@@ -29,6 +29,9 @@ pub struct RopeView {
 /// The phases of the half hitch.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Phase {
+    /// Only when the rope starts crossing itself (the crossed stratum's curl): pull the end
+    /// straight out from the hole until the rope is taut, which pops the curl out as twist.
+    Straighten,
     /// Lay the standing part straight out of the hole.
     Lay,
     /// Carry the end round the pole and tuck it: one chord to route way-point `k` (the
@@ -44,6 +47,7 @@ pub enum Phase {
 impl Phase {
     pub fn name(&self) -> &'static str {
         match self {
+            Phase::Straighten => "straighten",
             Phase::Lay => "lay",
             Phase::Route(_) => "route",
             Phase::Dress => "dress",
@@ -100,6 +104,11 @@ pub struct ExpertParams {
     /// Re-tucks when a dress draws the end back out of the nip: the route resumes from where
     /// the end lies (its first way-point past the end), then the dress again.
     pub re_tucks: u32,
+    /// Straighten (a rope that crosses itself at the start): the end goes this fraction of its
+    /// arc from where the rope leaves the pole out along the line from there to the end, so the
+    /// rope is taut (0.9 left the curl in every crossed seed tried, 1.0 removed it in all 8);
+    /// 0 never straightens.
+    pub straighten_frac: f64,
     /// Picked point for the end: this far back from the tip, m.
     pub end_back_m: f64,
     /// Least distance of the gripper path (the rope centre under it) from the pole surface.
@@ -142,6 +151,7 @@ impl Default for ExpertParams {
             dresses: 1,
             dress_until_rad: 0.0,
             re_tucks: 1,
+            straighten_frac: 1.0,
             end_back_m: 0.015,
             clearance_m: 0.008,
             snap_max_m: 0.04,
@@ -285,6 +295,20 @@ fn dist3(a: &[f64; 3], b: &[f64; 3]) -> f64 {
     ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
 }
 
+/// Self-crossings of the centreline seen from above (pairs of non-adjacent segments whose
+/// table-plane projections cross).
+pub fn self_crossings(cl: &[[f64; 3]]) -> usize {
+    let o = |p: &[f64; 3], q: &[f64; 3], r: &[f64; 3]| (q[0] - p[0]) * (r[1] - p[1]) - (q[1] - p[1]) * (r[0] - p[0]);
+    let mut n = 0;
+    for i in 0..cl.len().saturating_sub(1) {
+        for j in i + 2..cl.len() - 1 {
+            let (a, b, c, d) = (&cl[i], &cl[i + 1], &cl[j], &cl[j + 1]);
+            n += usize::from(o(a, b, c) * o(a, b, d) < 0.0 && o(c, d, a) * o(c, d, b) < 0.0);
+        }
+    }
+    n
+}
+
 /// The checker's diagram test on a view.
 pub fn diagram(v: &RopeView) -> Option<DiagramReport> {
     let pole = Pole { x_m: v.pole_xy_m[0], y_m: v.pole_xy_m[1], radius_m: v.pole_radius_m };
@@ -326,6 +350,10 @@ pub struct Expert {
     picked_arc_m: f64,
     /// The lay's target was cut back to what the anchored rope reaches.
     lay_clipped: bool,
+    /// Whether the straighten was considered (it is, once, before the first lay), and the
+    /// direction the end is pulled along (world, rad).
+    straighten_checked: bool,
+    straighten_dir_rad: f64,
     /// Back-outs done (each followed by a re-tuck with jittered targets).
     backed_out: u32,
     /// Dresses done, and re-tucks after a dress that lost the nip.
@@ -337,7 +365,7 @@ pub struct Expert {
 
 impl Expert {
     pub fn new(p: ExpertParams, seed: u64) -> Expert {
-        Expert { p, frame: None, phase: Some(Phase::Lay), attempt: 0, rng: SplitMix64::new(seed ^ 0x6578_7065_7274), target: None, picked_arc_m: 0.0, lay_clipped: false, backed_out: 0, dressed: 0, re_tucked: 0, actions: 0, retries: 0 }
+        Expert { p, frame: None, phase: Some(Phase::Lay), attempt: 0, rng: SplitMix64::new(seed ^ 0x6578_7065_7274), target: None, picked_arc_m: 0.0, lay_clipped: false, straighten_checked: false, straighten_dir_rad: 0.0, backed_out: 0, dressed: 0, re_tucked: 0, actions: 0, retries: 0 }
     }
 
     /// The wrap sense (+1 counter-clockwise seen from above), once the first action chose it.
@@ -439,7 +467,32 @@ impl Expert {
         let (jr, ja) = self.jitter();
         // The gripper path must clear the pole (the chord of the rope point under it).
         let min_d = f.radius_m + r + self.p.clearance_m;
+        if phase == Phase::Lay && !self.straighten_checked {
+            self.straighten_checked = true;
+            if self.p.straighten_frac > 0.0 && self_crossings(&v.centreline_m) > 0 {
+                self.phase = Some(Phase::Straighten);
+                return self.plan(v, keypoints);
+            }
+        }
         let (phase, pick_arc, target) = match phase {
+            Phase::Straighten => {
+                let exit = polar.iter().position(|&(rho, _)| rho > f.radius_m + 0.01).unwrap_or(0);
+                let e = v.centreline_m[exit];
+                let (pick, _) = line.at(end_arc);
+                let (dx, dy) = (pick[0] - e[0], pick[1] - e[1]);
+                let dir = dy.atan2(dx);
+                let d = self.p.straighten_frac * (end_arc - line.cum[exit]).max(0.0) + jr;
+                let place = [e[0] + d * dir.cos(), e[1] + d * dir.sin()];
+                let in_reach = (0..2).all(|i| place[i] >= self.p.workspace_min_xy_m[i] && place[i] <= self.p.workspace_max_xy_m[i]);
+                if !in_reach || chord_distance(&f, [pick[0], pick[1]], place) < min_d {
+                    // Out of the arm's reach or through the pole: tie from the rope as it lies.
+                    self.phase = Some(Phase::Lay);
+                    self.attempt = 0;
+                    return self.plan(v, keypoints);
+                }
+                self.straighten_dir_rad = dir;
+                (phase, end_arc, f.polar(place))
+            }
             Phase::Lay => {
                 let arc = snap(self.p.lay_arc_m);
                 // The rope is anchored in the hole: the picked point can go at most its arc
@@ -511,6 +564,7 @@ impl Expert {
         // the wrap sense) on the route, radially out for the lay and the dress.
         let a_world = f.exit_rad + f.sense * target.1;
         let phi_place = match phase {
+            Phase::Straighten => self.straighten_dir_rad,
             Phase::Lay => a_world,
             // Straight out as it lies: twisting the end in the nip drags strands into each other.
             Phase::Dress | Phase::BackOut => phi_pick,
@@ -562,6 +616,10 @@ impl Expert {
             None => (false, "checker refused the centreline".into()),
         };
         let (ok, why) = match phase {
+            Phase::Straighten => {
+                let n = self_crossings(&v.centreline_m);
+                (n == 0, format!("{n} self-crossings after straightening"))
+            }
             Phase::Lay => {
                 let line = Polyline::new(&v.centreline_m);
                 let (p, _) = line.at(self.picked_arc_m);
@@ -612,9 +670,17 @@ impl Expert {
             self.phase = Some(Phase::Route(0));
             return Ok(());
         }
+        if phase == Phase::Straighten && !ok && self.attempt >= self.p.retries.min(1) {
+            // Still crossed after a retry: tie from the rope as it lies (a crossed rope can
+            // still take the hitch).
+            self.attempt = 0;
+            self.phase = Some(Phase::Lay);
+            return Ok(());
+        }
         if ok {
             self.attempt = 0;
             self.phase = match phase {
+                Phase::Straighten => Some(Phase::Lay),
                 Phase::BackOut => Some(Phase::Route(0)),
                 Phase::Lay => Some(Phase::Route(0)),
                 Phase::Route(j) if j as usize + 1 < route_len => Some(Phase::Route(j + 1)),
@@ -726,6 +792,79 @@ mod tests {
             }
         }
         assert!(ex.next_action(&v).unwrap().is_none(), "a given-up episode has no more actions");
+    }
+
+    /// A 0.4 m rope from the hole, out along the exit direction, with one full curl (a loop of
+    /// 12 cm of rope, from 0.15 m) when `curl`, the later strand laid over.
+    fn curled(curl: bool) -> RopeView {
+        let (cx, cy, exit) = (0.7, 0.0, PI);
+        let (seg, mut heading) = (0.005, exit);
+        let mut cl = vec![[cx + 0.02 * exit.cos(), cy + 0.02 * exit.sin(), 0.005]];
+        for i in 1..=80 {
+            let s = i as f64 * seg;
+            if curl && (0.15..0.27).contains(&s) {
+                heading += TAU / 0.12 * seg;
+            } else {
+                heading += 0.3 * seg;
+            }
+            let p = cl[i - 1];
+            cl.push([p[0] + seg * heading.cos(), p[1] + seg * heading.sin(), 0.005]);
+        }
+        RopeView { centreline_m: cl, pole_xy_m: [cx, cy], pole_radius_m: 0.02, diameter_m: 0.01, exit_rad: exit }
+    }
+
+    #[test]
+    fn self_crossings_are_counted_from_above() {
+        assert_eq!(self_crossings(&curled(false).centreline_m), 0);
+        assert_eq!(self_crossings(&curled(true).centreline_m), 1);
+        // Height does not matter (seen from above), adjacency does not count.
+        let x = [[0.0, 0.0, 0.0], [1.0, 1.0, 0.0], [1.0, 0.0, 0.3], [0.0, 1.0, 0.3]];
+        assert_eq!(self_crossings(&x), 1);
+        assert_eq!(self_crossings(&x[..3]), 0);
+        assert_eq!(self_crossings(&[]), 0);
+    }
+
+    #[test]
+    fn a_rope_that_crosses_itself_is_pulled_taut_first_and_only_then() {
+        // Uncrossed: the lay comes first, as always.
+        let mut ex = Expert::new(ExpertParams::default(), 3);
+        assert_eq!(ex.next_action(&curled(false)).unwrap().unwrap().phase, Phase::Lay);
+
+        let v = curled(true);
+        let mut ex = Expert::new(ExpertParams::default(), 3);
+        let f = ex.frame(&v);
+        let a = ex.next_action(&v).unwrap().unwrap();
+        assert_eq!(a.phase, Phase::Straighten);
+        let line = Polyline::new(&v.centreline_m);
+        // The end is picked, and goes along the line from where the rope leaves the pole to
+        // it, as far as the rope between them is long.
+        assert!((a.pick_arc_m - (line.length_m() - ex.p.end_back_m)).abs() < 1e-9);
+        let exit = unwrapped_alpha(&v, &f).iter().position(|&(rho, _)| rho > f.radius_m + 0.01).unwrap();
+        let e = v.centreline_m[exit];
+        let out = |q: [f64; 3]| [q[0] - e[0], q[1] - e[1]];
+        let (to_pick, to_place) = (out(a.pick_m), out(a.place_m));
+        let cross = to_pick[0] * to_place[1] - to_pick[1] * to_place[0];
+        assert!(cross.abs() / (to_pick[0].hypot(to_pick[1]) * to_place[0].hypot(to_place[1])) < 1e-9, "along the line");
+        let want = ex.p.straighten_frac * (a.pick_arc_m - line.cum[exit]);
+        assert!((to_place[0].hypot(to_place[1]) - want).abs() < 1e-9);
+        assert!(to_place[0].hypot(to_place[1]) > to_pick[0].hypot(to_pick[1]) + 0.05, "further out than the end lies");
+        assert!((-FRAC_PI_2..=FRAC_PI_2).contains(&a.theta_rad));
+        // Still crossed: retried once (jittered), then the tie goes on from the rope as it lies.
+        ex.observe(&v).unwrap();
+        let b = ex.next_action(&v).unwrap().unwrap();
+        assert_eq!(b.phase, Phase::Straighten);
+        assert!((b.place_m[0] - a.place_m[0]).abs() + (b.place_m[1] - a.place_m[1]).abs() > 0.0);
+        ex.observe(&v).unwrap();
+        assert_eq!(ex.next_action(&v).unwrap().unwrap().phase, Phase::Lay);
+
+        // Uncrossed by it: on to the lay, and never straightened again.
+        let mut ex = Expert::new(ExpertParams::default(), 3);
+        assert_eq!(ex.next_action(&v).unwrap().unwrap().phase, Phase::Straighten);
+        ex.observe(&curled(false)).unwrap();
+        assert_eq!(ex.next_action(&v).unwrap().unwrap().phase, Phase::Lay);
+        // Off by configuration.
+        let mut ex = Expert::new(ExpertParams { straighten_frac: 0.0, ..ExpertParams::default() }, 3);
+        assert_eq!(ex.next_action(&v).unwrap().unwrap().phase, Phase::Lay);
     }
 
     #[test]
