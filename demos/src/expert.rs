@@ -104,10 +104,10 @@ pub struct ExpertParams {
     /// Re-tucks when a dress draws the end back out of the nip: the route resumes from where
     /// the end lies (its first way-point past the end), then the dress again.
     pub re_tucks: u32,
-    /// Straighten (a rope that crosses itself at the start): the end goes this fraction of its
-    /// arc from where the rope leaves the pole out along the line from there to the end, so the
-    /// rope is taut (0.9 left the curl in every crossed seed tried, 1.0 removed it in all 8);
-    /// 0 never straightens.
+    /// Straighten (a rope that crosses itself at the start): the end goes out along the exit
+    /// ray this fraction of its arc from where the rope leaves the pole, so the rope is taut
+    /// (0.9 left the curl in every crossed seed tried, 1.0 removed it in all 8); 0 never
+    /// straightens.
     pub straighten_frac: f64,
     /// Picked point for the end: this far back from the tip, m.
     pub end_back_m: f64,
@@ -354,6 +354,8 @@ pub struct Expert {
     /// direction the end is pulled along (world, rad).
     straighten_checked: bool,
     straighten_dir_rad: f64,
+    /// A straighten took (the rope no longer crosses itself).
+    straightened: bool,
     /// Back-outs done (each followed by a re-tuck with jittered targets).
     backed_out: u32,
     /// Dresses done, and re-tucks after a dress that lost the nip.
@@ -365,7 +367,7 @@ pub struct Expert {
 
 impl Expert {
     pub fn new(p: ExpertParams, seed: u64) -> Expert {
-        Expert { p, frame: None, phase: Some(Phase::Lay), attempt: 0, rng: SplitMix64::new(seed ^ 0x6578_7065_7274), target: None, picked_arc_m: 0.0, lay_clipped: false, straighten_checked: false, straighten_dir_rad: 0.0, backed_out: 0, dressed: 0, re_tucked: 0, actions: 0, retries: 0 }
+        Expert { p, frame: None, phase: Some(Phase::Lay), attempt: 0, rng: SplitMix64::new(seed ^ 0x6578_7065_7274), target: None, picked_arc_m: 0.0, lay_clipped: false, straighten_checked: false, straighten_dir_rad: 0.0, straightened: false, backed_out: 0, dressed: 0, re_tucked: 0, actions: 0, retries: 0 }
     }
 
     /// The wrap sense (+1 counter-clockwise seen from above), once the first action chose it.
@@ -375,6 +377,16 @@ impl Expert {
 
     pub fn phase(&self) -> Option<Phase> {
         self.phase
+    }
+
+    /// Whether the rope point the lay picks already lies on the exit ray where the lay puts it
+    /// (within 3 cm across the ray, from 3 cm past to 6 cm short of its place: the lay's own
+    /// test for a target the anchored rope cannot quite reach).
+    fn laid_by_straighten(&self, v: &RopeView, f: &Frame) -> bool {
+        let (p, _) = Polyline::new(&v.centreline_m).at(self.p.lay_arc_m);
+        let (rho, a) = f.polar([p[0], p[1]]);
+        let (lateral_m, short_m) = (rho * a.sin().abs(), self.p.lay_rho_m - rho * a.cos());
+        a.cos() > 0.0 && lateral_m < 0.03 && (-0.03..0.06).contains(&short_m)
     }
 
     /// The wrap sense is fixed once, from the side the free rope lies on at the start.
@@ -477,12 +489,12 @@ impl Expert {
         let (phase, pick_arc, target) = match phase {
             Phase::Straighten => {
                 let exit = polar.iter().position(|&(rho, _)| rho > f.radius_m + 0.01).unwrap_or(0);
-                let e = v.centreline_m[exit];
                 let (pick, _) = line.at(end_arc);
-                let (dx, dy) = (pick[0] - e[0], pick[1] - e[1]);
-                let dir = dy.atan2(dx);
+                // Out along the exit ray (α = 0), where the lay would put the standing part:
+                // taut along it, the standing part is laid too.
+                let dir = f.exit_rad;
                 let d = self.p.straighten_frac * (end_arc - line.cum[exit]).max(0.0) + jr;
-                let place = [e[0] + d * dir.cos(), e[1] + d * dir.sin()];
+                let place = f.xy(polar[exit].0 + d, 0.0);
                 let in_reach = (0..2).all(|i| place[i] >= self.p.workspace_min_xy_m[i] && place[i] <= self.p.workspace_max_xy_m[i]);
                 if !in_reach || chord_distance(&f, [pick[0], pick[1]], place) < min_d {
                     // Out of the arm's reach or through the pole: tie from the rope as it lies.
@@ -492,6 +504,12 @@ impl Expert {
                 }
                 self.straighten_dir_rad = dir;
                 (phase, end_arc, f.polar(place))
+            }
+            Phase::Lay if self.straightened && self.laid_by_straighten(v, &f) => {
+                // Pulled taut along the exit ray: the standing part already lies where the lay
+                // would put it.
+                self.phase = Some(Phase::Route(0));
+                return self.plan(v, keypoints);
             }
             Phase::Lay => {
                 let arc = snap(self.p.lay_arc_m);
@@ -680,7 +698,10 @@ impl Expert {
         if ok {
             self.attempt = 0;
             self.phase = match phase {
-                Phase::Straighten => Some(Phase::Lay),
+                Phase::Straighten => {
+                    self.straightened = true;
+                    Some(Phase::Lay)
+                }
                 Phase::BackOut => Some(Phase::Route(0)),
                 Phase::Lay => Some(Phase::Route(0)),
                 Phase::Route(j) if j as usize + 1 < route_len => Some(Phase::Route(j + 1)),
@@ -836,18 +857,16 @@ mod tests {
         let a = ex.next_action(&v).unwrap().unwrap();
         assert_eq!(a.phase, Phase::Straighten);
         let line = Polyline::new(&v.centreline_m);
-        // The end is picked, and goes along the line from where the rope leaves the pole to
-        // it, as far as the rope between them is long.
+        // The end is picked, and goes out along the exit ray (α = 0) as far from where the rope
+        // leaves the pole as the rope between them is long.
         assert!((a.pick_arc_m - (line.length_m() - ex.p.end_back_m)).abs() < 1e-9);
-        let exit = unwrapped_alpha(&v, &f).iter().position(|&(rho, _)| rho > f.radius_m + 0.01).unwrap();
-        let e = v.centreline_m[exit];
-        let out = |q: [f64; 3]| [q[0] - e[0], q[1] - e[1]];
-        let (to_pick, to_place) = (out(a.pick_m), out(a.place_m));
-        let cross = to_pick[0] * to_place[1] - to_pick[1] * to_place[0];
-        assert!(cross.abs() / (to_pick[0].hypot(to_pick[1]) * to_place[0].hypot(to_place[1])) < 1e-9, "along the line");
-        let want = ex.p.straighten_frac * (a.pick_arc_m - line.cum[exit]);
-        assert!((to_place[0].hypot(to_place[1]) - want).abs() < 1e-9);
-        assert!(to_place[0].hypot(to_place[1]) > to_pick[0].hypot(to_pick[1]) + 0.05, "further out than the end lies");
+        let polar = unwrapped_alpha(&v, &f);
+        let exit = polar.iter().position(|&(rho, _)| rho > f.radius_m + 0.01).unwrap();
+        let (rho, alpha) = f.polar([a.place_m[0], a.place_m[1]]);
+        assert!(alpha.abs() < 1e-9, "on the exit ray");
+        let want = polar[exit].0 + ex.p.straighten_frac * (a.pick_arc_m - line.cum[exit]);
+        assert!((rho - want).abs() < 1e-9);
+        assert!(rho > f.polar([a.pick_m[0], a.pick_m[1]]).0 + 0.05, "further out than the end lies");
         assert!((-FRAC_PI_2..=FRAC_PI_2).contains(&a.theta_rad));
         // Still crossed: retried once (jittered), then the tie goes on from the rope as it lies.
         ex.observe(&v).unwrap();
@@ -857,11 +876,17 @@ mod tests {
         ex.observe(&v).unwrap();
         assert_eq!(ex.next_action(&v).unwrap().unwrap().phase, Phase::Lay);
 
-        // Uncrossed by it: on to the lay, and never straightened again.
+        // Uncrossed by it, and the standing part taut along the exit ray: the lay is already
+        // done, on to the route (never straightened again).
         let mut ex = Expert::new(ExpertParams::default(), 3);
         assert_eq!(ex.next_action(&v).unwrap().unwrap().phase, Phase::Straighten);
         ex.observe(&curled(false)).unwrap();
-        assert_eq!(ex.next_action(&v).unwrap().unwrap().phase, Phase::Lay);
+        assert!(matches!(ex.next_action(&curled(false)).unwrap().unwrap().phase, Phase::Route(_)));
+        // Uncrossed but the standing part off the ray: the lay as usual.
+        let mut ex = Expert::new(ExpertParams::default(), 3);
+        assert_eq!(ex.next_action(&v).unwrap().unwrap().phase, Phase::Straighten);
+        ex.observe(&curled(false)).unwrap();
+        assert_eq!(ex.next_action(&view()).unwrap().unwrap().phase, Phase::Lay);
         // Off by configuration.
         let mut ex = Expert::new(ExpertParams { straighten_frac: 0.0, ..ExpertParams::default() }, 3);
         assert_eq!(ex.next_action(&v).unwrap().unwrap().phase, Phase::Lay);
