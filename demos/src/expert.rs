@@ -295,18 +295,10 @@ fn dist3(a: &[f64; 3], b: &[f64; 3]) -> f64 {
     ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
 }
 
-/// Self-crossings of the centreline seen from above (pairs of non-adjacent segments whose
-/// table-plane projections cross).
-pub fn self_crossings(cl: &[[f64; 3]]) -> usize {
-    let o = |p: &[f64; 3], q: &[f64; 3], r: &[f64; 3]| (q[0] - p[0]) * (r[1] - p[1]) - (q[1] - p[1]) * (r[0] - p[0]);
-    let mut n = 0;
-    for i in 0..cl.len().saturating_sub(1) {
-        for j in i + 2..cl.len() - 1 {
-            let (a, b, c, d) = (&cl[i], &cl[i + 1], &cl[j], &cl[j + 1]);
-            n += usize::from(o(a, b, c) * o(a, b, d) < 0.0 && o(c, d, a) * o(c, d, b) < 0.0);
-        }
-    }
-    n
+/// Self-crossings of the rope seen from above, as the checker finds them (before its
+/// simplification; the rope inside the pole left out). None when the checker refuses the view.
+pub fn self_crossings(v: &RopeView) -> Option<usize> {
+    diagram(v).map(|d| d.crossings_raw)
 }
 
 /// The checker's diagram test on a view.
@@ -350,10 +342,8 @@ pub struct Expert {
     picked_arc_m: f64,
     /// The lay's target was cut back to what the anchored rope reaches.
     lay_clipped: bool,
-    /// Whether the straighten was considered (it is, once, before the first lay), and the
-    /// direction the end is pulled along (world, rad).
+    /// Whether the straighten was considered (it is, once, before the first lay).
     straighten_checked: bool,
-    straighten_dir_rad: f64,
     /// A straighten took (the rope no longer crosses itself).
     straightened: bool,
     /// Back-outs done (each followed by a re-tuck with jittered targets).
@@ -367,7 +357,7 @@ pub struct Expert {
 
 impl Expert {
     pub fn new(p: ExpertParams, seed: u64) -> Expert {
-        Expert { p, frame: None, phase: Some(Phase::Lay), attempt: 0, rng: SplitMix64::new(seed ^ 0x6578_7065_7274), target: None, picked_arc_m: 0.0, lay_clipped: false, straighten_checked: false, straighten_dir_rad: 0.0, straightened: false, backed_out: 0, dressed: 0, re_tucked: 0, actions: 0, retries: 0 }
+        Expert { p, frame: None, phase: Some(Phase::Lay), attempt: 0, rng: SplitMix64::new(seed ^ 0x6578_7065_7274), target: None, picked_arc_m: 0.0, lay_clipped: false, straighten_checked: false, straightened: false, backed_out: 0, dressed: 0, re_tucked: 0, actions: 0, retries: 0 }
     }
 
     /// The wrap sense (+1 counter-clockwise seen from above), once the first action chose it.
@@ -470,18 +460,22 @@ impl Expert {
             let (p, _) = line.at(arc);
             (0..2).all(|i| p[i] >= self.p.workspace_min_xy_m[i] && p[i] <= self.p.workspace_max_xy_m[i])
         };
-        let mut end_arc = snap((line.length_m() - self.p.end_back_m).max(0.0));
         // An end out of the arm's workspace: the nearest point back along the rope that is in
         // it (the end trails behind the carry).
-        while !inside(end_arc) && end_arc > line.length_m() - 0.3 {
-            end_arc -= 0.01;
-        }
+        let in_workspace = |mut arc: f64| {
+            while !inside(arc) && arc > line.length_m() - 0.3 {
+                arc -= 0.01;
+            }
+            arc
+        };
+        let end_arc_unsnapped = in_workspace((line.length_m() - self.p.end_back_m).max(0.0));
+        let end_arc = in_workspace(snap((line.length_m() - self.p.end_back_m).max(0.0)));
         let (jr, ja) = self.jitter();
         // The gripper path must clear the pole (the chord of the rope point under it).
         let min_d = f.radius_m + r + self.p.clearance_m;
         if phase == Phase::Lay && !self.straighten_checked {
             self.straighten_checked = true;
-            if self.p.straighten_frac > 0.0 && self_crossings(&v.centreline_m) > 0 {
+            if self.p.straighten_frac > 0.0 && self_crossings(v).is_some_and(|n| n > 0) {
                 self.phase = Some(Phase::Straighten);
                 return self.plan(v, keypoints);
             }
@@ -489,21 +483,24 @@ impl Expert {
         let (phase, pick_arc, target) = match phase {
             Phase::Straighten => {
                 let exit = polar.iter().position(|&(rho, _)| rho > f.radius_m + 0.01).unwrap_or(0);
-                let (pick, _) = line.at(end_arc);
                 // Out along the exit ray (α = 0), where the lay would put the standing part:
-                // taut along it, the standing part is laid too.
-                let dir = f.exit_rad;
-                let d = self.p.straighten_frac * (end_arc - line.cum[exit]).max(0.0) + jr;
-                let place = f.xy(polar[exit].0 + d, 0.0);
-                let in_reach = (0..2).all(|i| place[i] >= self.p.workspace_min_xy_m[i] && place[i] <= self.p.workspace_max_xy_m[i]);
-                if !in_reach || chord_distance(&f, [pick[0], pick[1]], place) < min_d {
+                // taut along it, the standing part is laid too. A retry's jitter only shortens
+                // the pull: it is already as long as the rope.
+                let place_for = |arc: f64| f.xy(polar[exit].0 + self.p.straighten_frac * (arc - line.cum[exit]).max(0.0) - jr.abs(), 0.0);
+                let in_reach = |p: [f64; 2]| (0..2).all(|i| p[i] >= self.p.workspace_min_xy_m[i] && p[i] <= self.p.workspace_max_xy_m[i]);
+                let clear = |arc: f64| {
+                    let (pick, _) = line.at(arc);
+                    let place = place_for(arc);
+                    in_reach(place) && chord_distance(&f, [pick[0], pick[1]], place) >= min_d
+                };
+                // The snapped pick first, then the end where the expert wants it.
+                let Some(arc) = [end_arc, end_arc_unsnapped].into_iter().find(|&a| clear(a)) else {
                     // Out of the arm's reach or through the pole: tie from the rope as it lies.
                     self.phase = Some(Phase::Lay);
                     self.attempt = 0;
                     return self.plan(v, keypoints);
-                }
-                self.straighten_dir_rad = dir;
-                (phase, end_arc, f.polar(place))
+                };
+                (phase, arc, f.polar(place_for(arc)))
             }
             Phase::Lay if self.straightened && self.laid_by_straighten(v, &f) => {
                 // Pulled taut along the exit ray: the standing part already lies where the lay
@@ -582,7 +579,7 @@ impl Expert {
         // the wrap sense) on the route, radially out for the lay and the dress.
         let a_world = f.exit_rad + f.sense * target.1;
         let phi_place = match phase {
-            Phase::Straighten => self.straighten_dir_rad,
+            Phase::Straighten => f.exit_rad,
             Phase::Lay => a_world,
             // Straight out as it lies: twisting the end in the nip drags strands into each other.
             Phase::Dress | Phase::BackOut => phi_pick,
@@ -635,8 +632,10 @@ impl Expert {
         };
         let (ok, why) = match phase {
             Phase::Straighten => {
-                let n = self_crossings(&v.centreline_m);
-                (n == 0, format!("{n} self-crossings after straightening"))
+                match self_crossings(v) {
+                    Some(n) => (n == 0, format!("{n} self-crossings after straightening")),
+                    None => (false, "checker refused the centreline".into()),
+                }
             }
             Phase::Lay => {
                 let line = Polyline::new(&v.centreline_m);
@@ -836,13 +835,16 @@ mod tests {
 
     #[test]
     fn self_crossings_are_counted_from_above() {
-        assert_eq!(self_crossings(&curled(false).centreline_m), 0);
-        assert_eq!(self_crossings(&curled(true).centreline_m), 1);
-        // Height does not matter (seen from above), adjacency does not count.
-        let x = [[0.0, 0.0, 0.0], [1.0, 1.0, 0.0], [1.0, 0.0, 0.3], [0.0, 1.0, 0.3]];
-        assert_eq!(self_crossings(&x), 1);
-        assert_eq!(self_crossings(&x[..3]), 0);
-        assert_eq!(self_crossings(&[]), 0);
+        assert_eq!(self_crossings(&curled(false)), Some(0));
+        assert_eq!(self_crossings(&curled(true)), Some(1));
+        // Height does not matter (seen from above), adjacency does not count; what the checker
+        // refuses is no count.
+        let on = |cl: Vec<[f64; 3]>| RopeView { centreline_m: cl, ..curled(false) };
+        let x = vec![[0.0, 0.0, 0.005], [0.3, 0.3, 0.005], [0.3, 0.0, 0.2], [0.0, 0.3, 0.2]];
+        assert_eq!(self_crossings(&on(x.clone())), Some(1));
+        assert_eq!(self_crossings(&on(x[..3].to_vec())), Some(0));
+        assert_eq!(self_crossings(&on(vec![])), None);
+        assert_eq!(self_crossings(&on(vec![[f64::NAN, 0.0, 0.0], [0.1, 0.0, 0.0]])), None);
     }
 
     #[test]
@@ -873,6 +875,9 @@ mod tests {
         let b = ex.next_action(&v).unwrap().unwrap();
         assert_eq!(b.phase, Phase::Straighten);
         assert!((b.place_m[0] - a.place_m[0]).abs() + (b.place_m[1] - a.place_m[1]).abs() > 0.0);
+        // The jitter only shortens a pull that is already as long as the rope.
+        let (rho_b, alpha_b) = f.polar([b.place_m[0], b.place_m[1]]);
+        assert!(alpha_b.abs() < 1e-9 && rho_b < rho && rho_b >= rho - ex.p.jitter_rho_m);
         ex.observe(&v).unwrap();
         assert_eq!(ex.next_action(&v).unwrap().unwrap().phase, Phase::Lay);
 
