@@ -36,6 +36,10 @@ struct Args {
     /// Profile aid: run only DBSCAN on this shared cloud (5k, 20k, 60k, native640) and exit.
     #[arg(long)]
     only_dbscan: Option<String>,
+    /// With --only-dbscan: write this many KiB between runs, so that each run starts with
+    /// cold caches as in the pipeline (the other stages run between frames); 0: back to back.
+    #[arg(long, default_value_t = 0)]
+    evict_kib: usize,
     /// Profile aid: run only the synthetic 640×480 frame.
     #[arg(long)]
     only_frame: bool,
@@ -112,7 +116,13 @@ fn main() -> anyhow::Result<()> {
         let mut db = hitch_perception::dbscan::Dbscan::new(cloud.len());
         let (mut l, mut c) = (vec![0; cloud.len()], vec![false; cloud.len()]);
         let mut h = hist();
-        for _ in 0..args.reps {
+        let mut evict = vec![0u8; args.evict_kib * 1024];
+        for rep in 0..args.reps {
+            // One write per cache line is enough to displace it.
+            for b in evict.iter_mut().step_by(64) {
+                *b = b.wrapping_add(rep as u8 | 1);
+            }
+            std::hint::black_box(&evict);
             let t0 = rt_config::clock::monotonic_ns();
             db.run(&cloud, params.eps_m, params.min_samples, &mut l, &mut c)?;
             h.saturating_record((rt_config::clock::monotonic_ns() - t0).max(1));
