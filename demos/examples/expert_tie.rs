@@ -18,7 +18,8 @@ fn main() {
     // SNUGWORLD=1: the snug scenario (hitch_sim::world::snug_config). Expert geometry from env:
     // WRAP_RHO, WRAP_FROM_DEG, WRAP_TO_DEG, TUCK=rho,deg,rho,deg,rho,deg, LAY=arc,rho, CHORD_DEG,
     // DRESS (m out), DRESS_ROUND_DEG, BACKOUTS, ROPE_MU; PULL=1 runs the pull test (SNUGPULL=1:
-    // `PullTest::snug()`).
+    // `PullTest::snug()`); CROSSINGS=1 prints the checker's crossings and the rope in pole
+    // coordinates after each action.
     if std::env::var_os("SNUGWORLD").is_some() {
         cfg = hitch_sim::world::snug_config(cfg);
     }
@@ -146,6 +147,19 @@ fn main() {
                         d.as_ref().map(|d| d.winding_turns).unwrap_or(f64::NAN),
                         r.as_ref().err()
                     );
+                    // CROSSINGS=1: the checker's crossings after each action (arc of the
+                    // earlier and later visit, nip or not, winding between them).
+                    if let (Some(d), true) = (&d, std::env::var_os("CROSSINGS").is_some()) {
+                        let cs: Vec<String> = d.crossings.iter().map(|c| format!("{:.3}/{:.3} {} w {:+.2}", c.s_earlier_m(), c.s_later_m(), if c.is_nip() { "nip" } else { "over" }, c.winding)).collect();
+                        eprintln!("      raw {} kept [{}]", d.crossings_raw, cs.join(", "));
+                        if let Some(sense) = ex.sense() {
+                            let lay = *cell.world.layout();
+                            let f = hitch_sim::scripted::PoleFrame { centre: lay.pole_xy_m, radius_m: lay.pole_radius_m, exit_rad: lay.exit_angle_rad, sense };
+                            let pol = hitch_demos::expert::unwrapped_alpha(&v, &f);
+                            let all: Vec<String> = pol.iter().zip(&v.centreline_m).map(|((r, a), p)| format!("{:.0},{:.0},{:.0}", r * 1e3, a.to_degrees(), p[2] * 1e3)).collect();
+                            eprintln!("      (ρ mm, α°, z mm): {}", all.join(" "));
+                        }
+                    }
                     if let Err(e) = r {
                         stop = Some(format!("{e:?}"));
                         break;
