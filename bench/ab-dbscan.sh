@@ -3,13 +3,18 @@
 # the same drift of a shared machine; prints each binary's p50 per round and their minimum.
 # usage: bench/ab-dbscan.sh REPS ROUNDS "5k 20k 60k native640" BIN_A BIN_B [BIN_C ...]
 # (copy target/release/bench-perception aside after building each version.)
+# AB_FLAGS (default "--reshuffle --evict-kib 8192"): each run on a fresh permutation of the cloud
+# with cold caches, as frames come; back to back on one order the branch predictor learns the run
+# (5k: up to 2× faster than in the full run). Binaries before the thirteenth session: AB_FLAGS="".
 set -euo pipefail
+flags=${AB_FLAGS---reshuffle --evict-kib 8192}
 reps=$1 rounds=$2 clouds=$3
 shift 3
 for _ in $(seq "$rounds"); do
   for bin in "$@"; do
     for cloud in $clouds; do
-      p50=$(taskset -c 1 "$bin" --only-dbscan "$cloud" --reps "$reps" | awk '/ours dbscan/ {print $5}')
+      # shellcheck disable=SC2086
+      p50=$(taskset -c 1 "$bin" --only-dbscan "$cloud" --reps "$reps" $flags | awk '/ours dbscan/ {print $5}')
       echo "$bin $cloud $p50"
     done
   done

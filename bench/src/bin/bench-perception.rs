@@ -40,6 +40,10 @@ struct Args {
     /// cold caches as in the pipeline (the other stages run between frames); 0: back to back.
     #[arg(long, default_value_t = 0)]
     evict_kib: usize,
+    /// With --only-dbscan: a fresh permutation of the cloud before each run (untimed), so that
+    /// the branch predictor cannot learn the run by heart (frames differ every time).
+    #[arg(long)]
+    reshuffle: bool,
     /// Profile aid: run only the synthetic 640×480 frame.
     #[arg(long)]
     only_frame: bool,
@@ -112,8 +116,9 @@ fn main() -> anyhow::Result<()> {
     pin_one_core();
     let params = ClusterParams { kmeans_n_init: args.n_init, ..ClusterParams::default() };
     if let Some(name) = &args.only_dbscan {
-        let cloud = load(&args.clouds.join(format!("rope_{name}.npy")))?;
+        let mut cloud = load(&args.clouds.join(format!("rope_{name}.npy")))?;
         let mut db = hitch_perception::dbscan::Dbscan::new(cloud.len());
+        let mut rng = 0x9E37_79B9_7F4A_7C15u64;
         let (mut l, mut c) = (vec![0; cloud.len()], vec![false; cloud.len()]);
         let mut h = hist();
         let mut evict = vec![0u8; args.evict_kib * 1024];
@@ -123,6 +128,16 @@ fn main() -> anyhow::Result<()> {
                 *b = b.wrapping_add(rep as u8 | 1);
             }
             std::hint::black_box(&evict);
+            if args.reshuffle {
+                // Fisher–Yates on a splitmix64 stream (fixed seed: the same sequence every run).
+                for i in (1..cloud.len()).rev() {
+                    rng = rng.wrapping_add(0x9E37_79B9_7F4A_7C15);
+                    let mut z = rng;
+                    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+                    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+                    cloud.swap(i, ((z ^ (z >> 31)) % (i as u64 + 1)) as usize);
+                }
+            }
             let t0 = rt_config::clock::monotonic_ns();
             db.run(&cloud, params.eps_m, params.min_samples, &mut l, &mut c)?;
             h.saturating_record((rt_config::clock::monotonic_ns() - t0).max(1));
