@@ -4,8 +4,8 @@
 # usage: bench/ab-dbscan.sh REPS ROUNDS "5k 20k 60k native640" BIN_A BIN_B [BIN_C ...]
 # (copy target/release/bench-perception aside after building each version.)
 # AB_FLAGS (default "--reshuffle --evict-kib 8192"): each run on a fresh permutation of the cloud
-# with cold caches, as frames come; back to back on one order the branch predictor learns the run
-# (5k: up to 2× faster than in the full run). Binaries before the thirteenth session: AB_FLAGS="".
+# with DBSCAN's buffers cold, as frames come; back to back on one order the branch predictor
+# learns the run (5k: 2–3× faster than in the full run). Binaries before the thirteenth session: AB_FLAGS="".
 set -euo pipefail
 flags=${AB_FLAGS---reshuffle --evict-kib 8192}
 reps=$1 rounds=$2 clouds=$3

@@ -475,6 +475,8 @@ impl Expert {
         let min_d = f.radius_m + r + self.p.clearance_m;
         if phase == Phase::Lay && !self.straighten_checked {
             self.straighten_checked = true;
+            // A view the checker refuses is not straightened (nor, after a straighten, taken
+            // as uncrossed): either way the tie goes on by the lay.
             if self.p.straighten_frac > 0.0 && self_crossings(v).is_some_and(|n| n > 0) {
                 self.phase = Some(Phase::Straighten);
                 return self.plan(v, keypoints);
@@ -895,6 +897,28 @@ mod tests {
         // Off by configuration.
         let mut ex = Expert::new(ExpertParams { straighten_frac: 0.0, ..ExpertParams::default() }, 3);
         assert_eq!(ex.next_action(&v).unwrap().unwrap().phase, Phase::Lay);
+    }
+
+    #[test]
+    fn a_straighten_whose_snapped_pick_has_no_place_in_reach_picks_the_end_unsnapped() {
+        let v = curled(true);
+        let line = Polyline::new(&v.centreline_m);
+        let plain = Expert::new(ExpertParams::default(), 3).next_action(&v).unwrap().unwrap();
+        assert_eq!(plain.phase, Phase::Straighten);
+        // A keypoint 1 cm nearer the tip than the wanted pick: snapped there, the pull is 1 cm
+        // longer. A workspace edge 3 mm beyond the unsnapped place puts only that one in reach.
+        let (k, _) = line.at(plain.pick_arc_m + 0.01);
+        let dir = [plain.place_m[0] - 0.7, plain.place_m[1]];
+        assert!(dir[0] < 0.0 && dir[0].abs() > 10.0 * dir[1].abs(), "the exit ray runs along −x");
+        let tight = ExpertParams { workspace_min_xy_m: [plain.place_m[0] - 0.003, -0.58], ..ExpertParams::default() };
+        let snapped = Expert::new(ExpertParams::default(), 3).next_action_with(&v, Some(&[k])).unwrap().unwrap();
+        assert!((snapped.pick_arc_m - plain.pick_arc_m - 0.01).abs() < 1e-3, "snapped to the keypoint");
+        let a = Expert::new(tight, 3).next_action_with(&v, Some(&[k])).unwrap().unwrap();
+        assert_eq!(a.phase, Phase::Straighten);
+        assert!((a.pick_arc_m - plain.pick_arc_m).abs() < 1e-9, "the unsnapped end: {} vs {}", a.pick_arc_m, plain.pick_arc_m);
+        // With no place in reach for either, the lay.
+        let none = ExpertParams { workspace_min_xy_m: [plain.place_m[0] + 0.003, -0.58], ..ExpertParams::default() };
+        assert_eq!(Expert::new(none, 3).next_action_with(&v, Some(&[k])).unwrap().unwrap().phase, Phase::Lay);
     }
 
     #[test]

@@ -36,13 +36,14 @@ struct Args {
     /// Profile aid: run only DBSCAN on this shared cloud (5k, 20k, 60k, native640) and exit.
     #[arg(long)]
     only_dbscan: Option<String>,
-    /// With --only-dbscan: write this many KiB between runs, so that each run starts with
-    /// cold caches as in the pipeline (the other stages run between frames); 0: back to back.
-    #[arg(long, default_value_t = 0)]
+    /// With --only-dbscan: write this many KiB between runs, so that DBSCAN's own buffers start
+    /// cold as in the pipeline (the other stages run between frames; the cloud itself stays
+    /// warm, as segmentation leaves it); 0: back to back.
+    #[arg(long, default_value_t = 0, requires = "only_dbscan")]
     evict_kib: usize,
     /// With --only-dbscan: a fresh permutation of the cloud before each run (untimed), so that
     /// the branch predictor cannot learn the run by heart (frames differ every time).
-    #[arg(long)]
+    #[arg(long, requires = "only_dbscan")]
     reshuffle: bool,
     /// Profile aid: run only the synthetic 640×480 frame.
     #[arg(long)]
@@ -121,7 +122,8 @@ fn main() -> anyhow::Result<()> {
         let mut rng = 0x9E37_79B9_7F4A_7C15u64;
         let (mut l, mut c) = (vec![0; cloud.len()], vec![false; cloud.len()]);
         let mut h = hist();
-        let mut evict = vec![0u8; args.evict_kib * 1024];
+        let evict_bytes = args.evict_kib.checked_mul(1024).ok_or_else(|| anyhow::anyhow!("--evict-kib {} is too large", args.evict_kib))?;
+        let mut evict = vec![0u8; evict_bytes];
         for rep in 0..args.reps {
             // One write per cache line is enough to displace it.
             for b in evict.iter_mut().step_by(64) {
