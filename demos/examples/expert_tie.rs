@@ -28,6 +28,12 @@ fn main() {
         cfg.rope_contact = rt_config::RopeContact::Stiff;
         cfg.solver_iterations = n;
     }
+    // REST=straight | initial: the rope's stress-free shape (`sim.rope_rest`).
+    match std::env::var("REST").as_deref() {
+        Ok("straight") => cfg.rope_rest = rt_config::RopeRest::Straight,
+        Ok("initial") => cfg.rope_rest = rt_config::RopeRest::Initial,
+        _ => {}
+    }
     let envf = |k: &str| std::env::var(k).ok().and_then(|v| v.parse::<f64>().ok());
     if let Some(v) = envf("ROPE_MU") {
         cfg.rope_friction = Some(v);
@@ -90,6 +96,9 @@ fn main() {
         }
         if std::env::var_os("ROPE_MU").is_some() {
             sim.rope_friction = cfg.rope_friction;
+        }
+        if std::env::var_os("REST").is_some() {
+            sim.rope_rest = cfg.rope_rest;
         }
         cfg = sim;
         let mut dc = hitch_demos::episode::DemoConfig { expert: params, ..hitch_demos::episode::DemoConfig::new(cfg.clone(), full.perception) };

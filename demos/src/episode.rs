@@ -461,7 +461,7 @@ pub fn run_episode(cfg: &DemoConfig, episode: u32, seed: u64, stratum: InitialSt
             "image": { "width_px": IMAGE_WIDTH_PX, "height_px": IMAGE_HEIGHT_PX, "depth_unit_m": obs.frame.depth_unit_m,
                        "intrinsics": { "fx_px": obs.frame.intrinsics.fx_px, "fy_px": obs.frame.intrinsics.fy_px, "cx_px": obs.frame.intrinsics.cx_px, "cy_px": obs.frame.intrinsics.cy_px } },
             "scenario": { "rope_diameter_m": sim.rope_diameter_m, "rope_length_m": sim.rope_length_m, "material": format!("{:?}", sim.rope_material).to_lowercase(), "background": format!("{:?}", sim.background).to_lowercase(),
-                          "rope_contact": format!("{:?}", sim.rope_contact).to_lowercase(), "hole_height_m": sim.hole_height_m, "rope_friction": sim.rope_friction,
+                          "rope_contact": format!("{:?}", sim.rope_contact).to_lowercase(), "hole_height_m": sim.hole_height_m, "rope_friction": sim.rope_friction, "rope_rest": format!("{:?}", sim.rope_rest).to_lowercase(),
                           "pole": { "xy_m": pole.pole_xy_m, "radius_m": pole.pole_radius_m, "exit_rad": pole.exit_angle_rad, "wrap_sense": expert.sense() } },
             "steps": steps,
         });

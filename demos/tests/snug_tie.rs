@@ -1,6 +1,6 @@
 //! The expert's tie holds in the snug scenario (configs/sim_snug.toml: stiff rope–rope contact):
-//! an episode through the servo's RTDE client, as `hitch demos` records it, is formed and passes
-//! the pull test; the same world with the soft-contact tie (tuck under the hole leg, no dress)
+//! an episode from the crossed stratum through the servo's RTDE client, as `hitch demos` records
+//! it, is straightened, formed and passes the pull test; the same world with the soft-contact tie (tuck under the hole leg, no dress)
 //! is formed but does not hold. Two episodes, one per test (in parallel), ~2–4 min in a debug
 //! build (100 solver iterations).
 
@@ -16,22 +16,27 @@ fn snug_config() -> DemoConfig {
     DemoConfig::new(sim, cfg.perception.clone())
 }
 
-/// Seed 8's route ends early (437°: no clear chord), so its end still lies short after the
-/// first dress (488°); with one dress that tie slid 3.9 cm through the nip (run E), with the
-/// second it holds.
+/// Seed 12 from the crossed stratum: the straighten pulls its curl out, and its end still lies
+/// short after the first dress, so it is dressed twice; then it holds. With the rope remembering
+/// its initial shape (`rope_rest = "initial"`, before the fourteenth session) this seed's end
+/// went past the route without a half hitch (`REST=initial RTDE=1 SNUGWORLD=1 expert_tie 12 1
+/// crossed`): the curl came back as the end was carried.
 #[test]
-fn the_snug_expert_tie_holds() {
-    let cfg = snug_config();
+fn the_snug_expert_ties_a_crossed_rope_that_holds() {
+    let mut cfg = snug_config();
     assert!(cfg.expert.dress_m > 0.0 && cfg.expert.dresses == 2, "stiff contact picks the snug tie");
+    assert_eq!(cfg.sim.rope_rest, rt_config::RopeRest::Straight, "configs/sim_snug.toml's rope has no set");
+    cfg.sim.initial_state = rt_config::InitialStratum::Crossed;
     let dir = tempfile::tempdir().unwrap();
-    let m = generate(&cfg, 1, 8, dir.path(), 1, &|_, _, _| {}).unwrap();
+    let m = generate(&cfg, 1, 12, dir.path(), 1, &|_, _, _| {}).unwrap();
     assert!(m.errors.is_empty(), "{:?}", m.errors);
     let e = &m.episodes[0];
-    assert!(e.formed, "seed 8: {:?}", e.stop);
+    assert!(e.formed, "seed 12: {:?}", e.stop);
     let ep: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.path().join(&e.dir).join("episode.json")).unwrap()).unwrap();
-    let dresses = ep["steps"].as_array().unwrap().iter().filter(|s| s["action"]["phase"] == "dress").count();
-    assert_eq!(dresses, 2, "seed 8 is dressed twice");
-    assert_eq!(e.holds, Some(true), "seed 8: {:?}", e.holds_reasons);
+    let phases: Vec<&str> = ep["steps"].as_array().unwrap().iter().filter_map(|s| s["action"]["phase"].as_str()).collect();
+    assert_eq!(phases.first(), Some(&"straighten"), "{phases:?}");
+    assert_eq!(phases.iter().filter(|p| **p == "dress").count(), 2, "seed 12 is dressed twice: {phases:?}");
+    assert_eq!(e.holds, Some(true), "seed 12: {:?}", e.holds_reasons);
 }
 
 /// Negative control: the tie tucked only under the hole leg, undressed, in the same world.

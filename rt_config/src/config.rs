@@ -514,6 +514,17 @@ pub enum RopeContact {
     Stiff,
 }
 
+/// The rope's stress-free shape (MuJoCo's cable plugin: bending and twist are measured from it).
+#[derive(Debug, Clone, Copy, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "kebab-case")]
+pub enum RopeRest {
+    /// The seed's initial shape (the plugin's default): the rope keeps a memory of it, the
+    /// crossed stratum's 2π loop included, and curls back towards it when slack.
+    Initial,
+    /// Straight (the plugin's `flat`), as a rope off the reel without set.
+    Straight,
+}
+
 #[derive(Debug, Clone, Copy, Deserialize, PartialEq, Eq)]
 #[serde(rename_all = "kebab-case")]
 pub enum InitialStratum {
@@ -565,6 +576,7 @@ pub struct SimConfig {
     pub solver_iterations: usize,
     /// Rope friction instead of the material's (rope–pole gets at least 0.9).
     pub rope_friction: Option<f64>,
+    pub rope_rest: RopeRest,
     pub initial_state: InitialStratum,
     /// Pole centre on the table (base frame), radius and height.
     pub pole_xy_m: [f64; 2],
@@ -604,6 +616,7 @@ impl Default for SimConfig {
             rope_contact: RopeContact::Soft,
             solver_iterations: 15,
             rope_friction: None,
+            rope_rest: RopeRest::Initial,
             initial_state: InitialStratum::Uncrossed,
             pole_xy_m: [0.75, 0.25],
             pole_radius_m: 0.04,
@@ -978,6 +991,9 @@ rate_hz = 500
             assert_eq!(parse(&sim(bad)).unwrap_err().key(), Some("sim.realtime_factor"), "{bad}");
         }
         assert!(parse(&sim("rope_contact = \"glue\"")).is_err());
+        assert_eq!(parse(&sim("")).unwrap().sim.rope_rest, RopeRest::Initial);
+        assert_eq!(parse(&sim("rope_rest = \"straight\"")).unwrap().sim.rope_rest, RopeRest::Straight);
+        assert!(parse(&sim("rope_rest = \"curly\"")).is_err());
     }
 
     #[test]

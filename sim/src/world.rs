@@ -49,6 +49,8 @@ pub struct RopeParams {
     pub twist_pa: f64,
     pub damping: f64,
     pub friction: f64,
+    /// Stress-free shape straight (the cable plugin's `flat`) rather than the initial shape.
+    pub rest_straight: bool,
 }
 
 impl RopeParams {
@@ -70,6 +72,7 @@ impl RopeParams {
             twist_pa,
             damping: 0.002,
             friction,
+            rest_straight: c.rope_rest == rt_config::RopeRest::Straight,
         }
     }
 
@@ -165,6 +168,8 @@ impl Default for PhysicsOptions {
 /// The snug scenario (docs/sim.md, "Fourth round"; the tie that holds under the pull test,
 /// `HalfHitchPlan::snug`): `base` with a 0.5 m rope, the hole at 18 mm, stiff rope–rope contact,
 /// 100 CG iterations and rope friction 1.0 (nylon on nylon 0.8–1.0). All of it is `[sim]` config.
+/// configs/sim_snug.toml (the demos' world) also sets `rope_rest = "straight"`; this keeps the
+/// base's rest shape (the scripted tie's tests were measured with the initial one).
 pub fn snug_config(base: SimConfig) -> SimConfig {
     SimConfig {
         rope_length_m: 0.5,
@@ -775,6 +780,7 @@ fn scene_xml(rope: &RopeParams, lay: &Layout, vertices: &[[f64; 3]], phys: &Phys
         <config key="twist" value="{twist}"/>
         <config key="bend" value="{bend}"/>
         <config key="vmax" value="0"/>
+        <config key="flat" value="{flat}"/>
       </plugin>
       <joint kind="main" damping="{damp}" armature="0.00001"/>
       <geom type="capsule" size="{r}" density="{density}" friction="{rf} 0.005 0.0001"{rope_sol} rgba="0.15 0.35 0.85 1"/>
@@ -791,6 +797,7 @@ fn scene_xml(rope: &RopeParams, lay: &Layout, vertices: &[[f64; 3]], phys: &Phys
         pr = lay.pole_radius_m,
         twist = rope.twist_pa,
         bend = rope.bend_pa,
+        flat = rope.rest_straight,
         damp = rope.damping,
         rf = rope.friction,
         iters = phys.iterations,

@@ -3,7 +3,7 @@
 
 use hitch_sim::world::{GraspState, World};
 use nalgebra::Isometry3;
-use rt_config::{InitialStratum, SimConfig};
+use rt_config::{InitialStratum, RopeRest, SimConfig};
 
 fn cfg() -> SimConfig {
     SimConfig {
@@ -87,6 +87,41 @@ fn grasp_lifts_a_segment_and_release_drops_it() {
     let (a3, _) = w.segment_ends(k);
     assert!(a3.z < 0.03, "released rope fell back: {a3:?}");
     assert!(w.min_nonadjacent_distance_m() > 0.8 * w.rope().diameter_m);
+}
+
+#[test]
+fn a_rope_lifted_by_its_end_keeps_its_initial_loop_only_with_an_initial_rest_shape() {
+    // The cable plugin measures bending from the rest shape: by default the shape the seed built
+    // the rope in, so the crossed stratum's 2π loop is stress-free and a rope hanging from its
+    // end still bends there; with `rope_rest = "straight"` it hangs straight.
+    let turning = |rest: RopeRest| {
+        let c = SimConfig { initial_state: InitialStratum::Crossed, rope_rest: rest, ..cfg() };
+        let mut w = World::new(&c, 2, 0.3).unwrap();
+        let k = w.rope().segments - 1;
+        let (a, b) = w.segment_ends(k);
+        let mut tcp = Isometry3::translation((a.x + b.x) / 2.0, (a.y + b.y) / 2.0, (a.z + b.z) / 2.0);
+        w.step(&tcp, true).unwrap();
+        assert_eq!(w.grasp(), GraspState::Holding { segment: k });
+        // Up 0.5 m at 15 cm/s (the 1 m rope still slack from the hole), then 1 s to stop swinging.
+        for _ in 0..1667 {
+            tcp.translation.vector.z += 0.0003;
+            w.step(&tcp, true).unwrap();
+        }
+        for _ in 0..500 {
+            w.step(&tcp, true).unwrap();
+        }
+        assert_eq!(w.grasp(), GraspState::Holding { segment: k });
+        // Total turning of the tangent along the hanging part (above 5 cm), rad.
+        let mut cl = Vec::new();
+        w.centreline(&mut cl);
+        let dirs: Vec<nalgebra::Vector3<f64>> = cl.windows(2).filter(|p| p[0][2] > 0.05).map(|p| nalgebra::Vector3::new(p[1][0] - p[0][0], p[1][1] - p[0][1], p[1][2] - p[0][2]).normalize()).collect();
+        dirs.windows(2).map(|d| d[0].dot(&d[1]).clamp(-1.0, 1.0).acos()).sum::<f64>()
+    };
+    let (initial, straight) = (turning(RopeRest::Initial), turning(RopeRest::Straight));
+    eprintln!("hanging rope's total turning: initial rest {initial:.2} rad, straight rest {straight:.2} rad");
+    // Measured: 2.68 against 1.97 rad (the bend out of the hole is common to both; the tension
+    // of the hanging rope pulls most of the loop out).
+    assert!(initial > straight + 0.35, "initial rest {initial} rad, straight rest {straight} rad");
 }
 
 #[test]
