@@ -28,11 +28,16 @@ fn main() {
         cfg.rope_contact = rt_config::RopeContact::Stiff;
         cfg.solver_iterations = n;
     }
-    // REST=straight | initial: the rope's stress-free shape (`sim.rope_rest`).
-    match std::env::var("REST").as_deref() {
-        Ok("straight") => cfg.rope_rest = rt_config::RopeRest::Straight,
-        Ok("initial") => cfg.rope_rest = rt_config::RopeRest::Initial,
-        _ => {}
+    // REST=straight | initial: the rope's stress-free shape (`sim.rope_rest`). Unset: the
+    // kinematic cell's snug_config keeps the initial shape, RTDE=1 takes configs/*.toml's.
+    let rest = match std::env::var("REST").as_deref() {
+        Ok("straight") => Some(rt_config::RopeRest::Straight),
+        Ok("initial") => Some(rt_config::RopeRest::Initial),
+        Ok(v) => panic!("REST={v}: straight or initial"),
+        Err(_) => None,
+    };
+    if let Some(r) = rest {
+        cfg.rope_rest = r;
     }
     let envf = |k: &str| std::env::var(k).ok().and_then(|v| v.parse::<f64>().ok());
     if let Some(v) = envf("ROPE_MU") {
@@ -97,8 +102,8 @@ fn main() {
         if std::env::var_os("ROPE_MU").is_some() {
             sim.rope_friction = cfg.rope_friction;
         }
-        if std::env::var_os("REST").is_some() {
-            sim.rope_rest = cfg.rope_rest;
+        if let Some(r) = rest {
+            sim.rope_rest = r;
         }
         cfg = sim;
         let mut dc = hitch_demos::episode::DemoConfig { expert: params, ..hitch_demos::episode::DemoConfig::new(cfg.clone(), full.perception) };

@@ -90,10 +90,11 @@ fn grasp_lifts_a_segment_and_release_drops_it() {
 }
 
 #[test]
-fn a_rope_lifted_by_its_end_keeps_its_initial_loop_only_with_an_initial_rest_shape() {
+fn a_rope_lifted_by_its_end_bends_more_where_it_remembers_its_initial_loop() {
     // The cable plugin measures bending from the rest shape: by default the shape the seed built
     // the rope in, so the crossed stratum's 2π loop is stress-free and a rope hanging from its
-    // end still bends there; with `rope_rest = "straight"` it hangs straight.
+    // end still bends there; with `rope_rest = "straight"` it hangs straighter (the default 1 m
+    // world, soft contact: the memory does not depend on the snug scenario's keys).
     let turning = |rest: RopeRest| {
         let c = SimConfig { initial_state: InitialStratum::Crossed, rope_rest: rest, ..cfg() };
         let mut w = World::new(&c, 2, 0.3).unwrap();

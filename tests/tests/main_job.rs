@@ -3,8 +3,8 @@
 //! over RTDE — ties a half hitch, and the set stops by itself when the expert is done.
 //! A tap checks Algorithm 1's protocol on the bus: one action at a time, each computed from a
 //! keypoint set captured after the servo reported the arm settled, each answered done.
-//! The cell is the snug scenario's (configs/sim_snug.toml's `[sim]` keys; `make run` runs the
-//! default world). Slow: ~3.3 min of real time in a debug build.
+//! The cell is the snug scenario's (configs/sim_snug.toml's physics keys, with the rope's initial
+//! rest shape, not its `rope_rest = "straight"`; `make run` runs the default world). Slow: ~3.3 min of real time in a debug build.
 
 use hitch_bus::testing::TestDomain;
 use hitch_bus::Bus;
