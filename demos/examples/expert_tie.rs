@@ -89,7 +89,8 @@ fn main() {
         let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
         // [sim] and [perception] of configs/sim_snug.toml (SNUGWORLD) or configs/sim.toml, as
         // `hitch demos --config` reads them; `crossed`, STIFF and ROPE_MU still apply, and the
-        // expert's env (TUCK, DRESS, …) as above.
+        // expert's env (TUCK, DRESS, …) as above. Without `crossed` the stratum is the config's
+        // (configs/sim_snug.toml's "random": odd seeds uncrossed, even crossed, as in `hitch demos`).
         let file = if std::env::var_os("SNUGWORLD").is_some() { "configs/sim_snug.toml" } else { "configs/sim.toml" };
         let full = rt_config::Config::load(&root.join(file)).expect("config");
         let mut sim = SimConfig { mujoco_plugin_dir: cfg.mujoco_plugin_dir.clone(), ..full.sim.clone() };
