@@ -109,6 +109,10 @@ pub struct ExpertParams {
     /// (0.9 left the curl in every crossed seed tried, 1.0 removed it in all 8); 0 never
     /// straightens.
     pub straighten_frac: f64,
+    /// Skips the lay of a rope that already lies along the exit ray (its standing point within
+    /// 3 cm of the ray, from 3 cm past to 6 cm short of the lay's place), as it always does after
+    /// a straighten.
+    pub skip_laid: bool,
     /// Picked point for the end: this far back from the tip, m.
     pub end_back_m: f64,
     /// Least distance of the gripper path (the rope centre under it) from the pole surface.
@@ -152,6 +156,7 @@ impl Default for ExpertParams {
             dress_until_rad: 0.0,
             re_tucks: 1,
             straighten_frac: 1.0,
+            skip_laid: false,
             end_back_m: 0.015,
             clearance_m: 0.008,
             snap_max_m: 0.04,
@@ -186,6 +191,8 @@ impl ExpertParams {
             // dress slid (6 of 6, 2.5–3.9 cm through the nip), 60 of the 64 past 505° held.
             dresses: 2,
             dress_until_rad: 505f64.to_radians(),
+            skip_laid: true,
+            max_chord_rad: 150f64.to_radians(),
             ..ExpertParams::default()
         }
     }
@@ -372,7 +379,7 @@ impl Expert {
     /// Whether the rope point the lay picks already lies on the exit ray where the lay puts it
     /// (within 3 cm across the ray, from 3 cm past to 6 cm short of its place: the lay's own
     /// test for a target the anchored rope cannot quite reach).
-    fn laid_by_straighten(&self, v: &RopeView, f: &Frame) -> bool {
+    fn already_laid(&self, v: &RopeView, f: &Frame) -> bool {
         let (p, _) = Polyline::new(&v.centreline_m).at(self.p.lay_arc_m);
         let (rho, a) = f.polar([p[0], p[1]]);
         let (lateral_m, short_m) = (rho * a.sin().abs(), self.p.lay_rho_m - rho * a.cos());
@@ -504,9 +511,9 @@ impl Expert {
                 };
                 (phase, arc, f.polar(place_for(arc)))
             }
-            Phase::Lay if self.straightened && self.laid_by_straighten(v, &f) => {
-                // Pulled taut along the exit ray: the standing part already lies where the lay
-                // would put it.
+            Phase::Lay if (self.straightened || self.p.skip_laid) && self.already_laid(v, &f) => {
+                // Pulled taut along the exit ray (or lying along it from the start): the
+                // standing part already lies where the lay would put it.
                 self.phase = Some(Phase::Route(0));
                 return self.plan(v, keypoints);
             }
@@ -897,6 +904,21 @@ mod tests {
         // Off by configuration.
         let mut ex = Expert::new(ExpertParams { straighten_frac: 0.0, ..ExpertParams::default() }, 3);
         assert_eq!(ex.next_action(&v).unwrap().unwrap().phase, Phase::Lay);
+    }
+
+    #[test]
+    fn a_rope_already_along_the_exit_ray_is_laid_only_without_skip_laid() {
+        let skip = ExpertParams { skip_laid: true, ..ExpertParams::default() };
+        // Uncrossed, its standing point on the exit ray: straight to the route.
+        let mut ex = Expert::new(skip, 3);
+        assert!(matches!(ex.next_action(&curled(false)).unwrap().unwrap().phase, Phase::Route(_)));
+        // The standing part off the ray: laid all the same.
+        let mut ex = Expert::new(skip, 3);
+        assert_eq!(ex.next_action(&view()).unwrap().unwrap().phase, Phase::Lay);
+        // Without it, laid wherever it lies (unless a straighten pulled it taut).
+        let mut ex = Expert::new(ExpertParams::default(), 3);
+        assert_eq!(ex.next_action(&curled(false)).unwrap().unwrap().phase, Phase::Lay);
+        assert!(ExpertParams::snug().skip_laid && !ExpertParams::default().skip_laid);
     }
 
     #[test]

@@ -16,15 +16,15 @@ fn snug_config() -> DemoConfig {
     DemoConfig::new(sim, cfg.perception.clone())
 }
 
-/// Seed 12 from the crossed stratum: the straighten pulls its curl out, and its end still lies
-/// short after the first dress, so it is dressed twice; then it holds. With the rope remembering
-/// its initial shape (`rope_rest = "initial"`, before the fourteenth session) this seed's end
-/// went past the route without a half hitch (`REST=initial RTDE=1 SNUGWORLD=1 expert_tie 12 1
-/// crossed`): the curl came back as the end was carried.
+/// Seed 12 from the crossed stratum: the straighten pulls its curl out, the route goes round and
+/// under the standing part, one dress (two at most) draws the slack through; then it holds.
+/// With the rope remembering its initial shape (`rope_rest = "initial"`, before the fourteenth
+/// session) this seed's end went past the route without a half hitch (`REST=initial RTDE=1
+/// SNUGWORLD=1 expert_tie 12 1 crossed`): the curl came back as the end was carried.
 #[test]
 fn the_snug_expert_ties_a_crossed_rope_that_holds() {
     let mut cfg = snug_config();
-    assert!(cfg.expert.dress_m > 0.0 && cfg.expert.dresses == 2, "stiff contact picks the snug tie");
+    assert!(cfg.expert.dress_m > 0.0 && cfg.expert.dresses == 2 && cfg.expert.skip_laid, "stiff contact picks the snug tie");
     assert_eq!(cfg.sim.rope_rest, rt_config::RopeRest::Straight, "configs/sim_snug.toml's rope has no set");
     cfg.sim.initial_state = rt_config::InitialStratum::Crossed;
     let dir = tempfile::tempdir().unwrap();
@@ -35,18 +35,23 @@ fn the_snug_expert_ties_a_crossed_rope_that_holds() {
     let ep: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.path().join(&e.dir).join("episode.json")).unwrap()).unwrap();
     let phases: Vec<&str> = ep["steps"].as_array().unwrap().iter().filter_map(|s| s["action"]["phase"].as_str()).collect();
     assert_eq!(phases.first(), Some(&"straighten"), "{phases:?}");
-    assert_eq!(phases.iter().filter(|p| **p == "dress").count(), 2, "seed 12 is dressed twice: {phases:?}");
+    assert_eq!(phases.last(), Some(&"dress"), "{phases:?}");
+    assert!((1..=2).contains(&phases.iter().filter(|p| **p == "dress").count()), "{phases:?}");
+    assert!(!phases.contains(&"lay"), "the straighten laid the standing part: {phases:?}");
     assert_eq!(e.holds, Some(true), "seed 12: {:?}", e.holds_reasons);
 }
 
-/// Negative control: the tie tucked only under the hole leg, undressed, in the same world.
+/// Negative control: the tie tucked only under the hole leg, undressed, in the same world. Seed 3
+/// (uncrossed): seed 1's loose tie, which formed until the servo's free moves got faster
+/// (sixteenth session), now ends its last chord without the nip.
 #[test]
 fn the_loose_tie_does_not_hold_in_the_same_world() {
     let loose = DemoConfig { expert: ExpertParams::default(), ..snug_config() };
     let dir = tempfile::tempdir().unwrap();
-    let m = generate(&loose, 1, 1, dir.path(), 1, &|_, _, _| {}).unwrap();
+    let m = generate(&loose, 1, 3, dir.path(), 1, &|_, _, _| {}).unwrap();
     assert!(m.errors.is_empty(), "{:?}", m.errors);
     let e = &m.episodes[0];
-    assert!(e.formed, "loose tie, seed 1: {:?}", e.stop);
+    assert!(e.formed, "loose tie, seed 3: {:?}", e.stop);
     assert_eq!(e.holds, Some(false), "the loose tie should slide");
 }
+

@@ -20,6 +20,12 @@ pub struct MotionParams {
     /// Height of the lifted rope during transport above the place point, m.
     pub lift_m: f64,
     pub speed_m_s: f64,
+    /// Speed and peak accelerations of the free moves between the observation pose and the
+    /// hover poses (gripper open, above the rope): the rope is not touched there, so only the
+    /// joints bound them (the plan is stretched where a joint would exceed its limits).
+    pub free_speed_m_s: f64,
+    pub free_accel_m_s2: f64,
+    pub free_yaw_accel_rad_s2: f64,
     /// Slow speed near the rope (descend, lower).
     pub approach_speed_m_s: f64,
     pub yaw_rate_rad_s: f64,
@@ -42,6 +48,12 @@ impl Default for MotionParams {
             grasp_offset_m: 0.0,
             lift_m: 0.06,
             speed_m_s: 0.20,
+            // At 0.2 m/s, 0.4 m/s² and 0.75 rad/s² these two moves were 12 of an action's 22 s
+            // of sim time (the demos' physics, run L); now ~6 s.
+            free_speed_m_s: 0.5,
+            free_accel_m_s2: 0.5,
+            // Wrist 3 follows the yaw almost one to one: under its 1.4 rad/s² limit.
+            free_yaw_accel_rad_s2: 1.0,
             approach_speed_m_s: 0.08,
             yaw_rate_rad_s: 1.5,
             // 0.5 m/s² left joint 3 at 1.69 rad/s² (limit 1.4 × 1.2) on 2 of 30 demonstration
@@ -154,19 +166,21 @@ impl Plan {
         let mut push = |phase, from: DownPose, to: DownPose, speed: f64, closed: bool, dwell_s: f64| {
             let d = ((0..3).map(|i| (to.p_m[i] - from.p_m[i]).powi(2)).sum::<f64>()).sqrt();
             let dyaw = (to.yaw_rad - from.yaw_rad).abs();
+            let free = matches!(phase, ExecPhase::PreGrasp | ExecPhase::Return);
+            let (accel, yaw_accel) = if free { (p.free_accel_m_s2, p.free_yaw_accel_rad_s2) } else { (p.accel_m_s2, p.yaw_accel_rad_s2) };
             // Minimum jerk peaks at 1.875× the mean speed and at 5.774·D/T² in acceleration:
             // size the duration for both peaks, in translation and in yaw.
             let t = (1.875 * d / speed)
                 .max(1.875 * dyaw / p.yaw_rate_rad_s)
-                .max((5.774 * d / p.accel_m_s2).sqrt())
-                .max((5.774 * dyaw / p.yaw_accel_rad_s2).sqrt())
+                .max((5.774 * d / accel).sqrt())
+                .max((5.774 * dyaw / yaw_accel).sqrt())
                 .max(dwell_s)
                 .max(0.05);
             plan.segs[plan.n] = Segment { phase, from, to, duration_s: t, gripper_closed: closed };
             plan.n += 1;
             plan.total_s += t;
         };
-        push(ExecPhase::PreGrasp, start, pre, p.speed_m_s, false, 0.0);
+        push(ExecPhase::PreGrasp, start, pre, p.free_speed_m_s, false, 0.0);
         push(ExecPhase::Descend, pre, grasp, p.approach_speed_m_s, false, 0.0);
         push(ExecPhase::Close, grasp, grasp, 1.0, true, p.close_s);
         push(ExecPhase::Lift, grasp, lift, p.approach_speed_m_s, true, 0.0);
@@ -174,7 +188,7 @@ impl Plan {
         push(ExecPhase::Lower, carry, put, p.approach_speed_m_s, true, 0.0);
         push(ExecPhase::Open, put, put, 1.0, false, p.open_s);
         push(ExecPhase::Retreat, put, post, p.approach_speed_m_s, false, 0.0);
-        push(ExecPhase::Return, post, start, p.speed_m_s, false, 0.0);
+        push(ExecPhase::Return, post, start, p.free_speed_m_s, false, 0.0);
         Ok(plan)
     }
 
@@ -386,7 +400,7 @@ mod tests {
     fn a_plan_too_fast_for_the_joints_is_stretched_until_every_cycle_passes() {
         let q0 = rt_config::SimConfig::default().q_initial_rad;
         // Five times the speeds and ten times the accelerations the defaults allow.
-        let p = MotionParams { speed_m_s: 1.0, yaw_rate_rad_s: 7.5, accel_m_s2: 4.0, yaw_accel_rad_s2: 7.5, ..MotionParams::default() };
+        let p = MotionParams { speed_m_s: 1.0, free_speed_m_s: 2.5, yaw_rate_rad_s: 7.5, accel_m_s2: 4.0, free_accel_m_s2: 6.0, yaw_accel_rad_s2: 7.5, free_yaw_accel_rad_s2: 12.0, ..MotionParams::default() };
         let mut plan = Plan::new(start(), [0.7, 0.0, 0.005], 0.3, 1.2, [0.8, 0.2, 0.005], &p).unwrap();
         assert!(all_samples_pass(&plan, &q0, 1.0).is_err(), "the test needs a plan that fails");
         let before = plan.total_s;
@@ -421,7 +435,8 @@ mod tests {
             t += dt;
             let s = plan.sample(t);
             let v = ((0..3).map(|i| (s.pose.p_m[i] - prev.p_m[i]).powi(2)).sum::<f64>()).sqrt() / dt;
-            assert!(v <= p.speed_m_s * 1.01, "TCP speed {v} at t {t}");
+            let limit = if matches!(s.phase, ExecPhase::PreGrasp | ExecPhase::Return) { p.free_speed_m_s } else { p.speed_m_s };
+            assert!(v <= limit * 1.01, "TCP speed {v} at t {t} ({:?})", s.phase);
             // Margin 1.0: within the UR10e's speed and acceleration limits at every cycle.
             (q, qd) = joint_target(&m, &s.pose, &q, &qd, dt, 1.0).unwrap_or_else(|e| panic!("t {t}: {e}"));
             prev = s.pose;
@@ -438,10 +453,16 @@ mod tests {
         let dt = 0.002;
         let picks = [[0.5, 0.0, 0.005], [0.75, 0.25, 0.005], [0.45, -0.2, 0.02]];
         let places = [[0.5, 0.01, 0.005], [0.8, -0.1, 0.005], [0.6, 0.3, 0.01]];
+        let mut stretched = 0;
         for pick in picks {
             for place in places {
                 for (grasp_yaw, theta) in [(0.0, 1.5707), (1.2, -1.5707), (-0.7, 0.3), (0.4, 0.0)] {
-                    let plan = Plan::new(s0, pick, grasp_yaw, theta, place, &p).unwrap();
+                    // As the servo executes it: fitted to the joint limits first (the free
+                    // moves' Cartesian bounds are not joint bounds everywhere).
+                    let mut plan = Plan::new(s0, pick, grasp_yaw, theta, place, &p).unwrap();
+                    if plan.fit_to_joint_limits(&m, &q0, dt, 1.0).unwrap() > 0 {
+                        stretched += 1;
+                    }
                     let (mut q, mut qd) = (q0, [0.0; 6]);
                     let mut t = 0.0;
                     while t < plan.total_s + 0.05 {
@@ -452,6 +473,8 @@ mod tests {
                 }
             }
         }
+        // The plan's own bounds do most of the work: few plans need stretching.
+        assert!(stretched <= 36 / 4, "{stretched} of 36 plans stretched");
     }
 
     #[test]
