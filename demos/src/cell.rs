@@ -1,6 +1,8 @@
 //! Where the expert's actions run. [`KinematicCell`] samples the servo's own motion plan
 //! (`hitch_servo::motion::Plan`) every 2 ms and moves the TCP there exactly (no controller):
-//! the quick way to develop the expert.
+//! the quick way to develop the expert. The plan as planned: the servo also stretches segments
+//! where a joint would exceed its limits (mostly the free moves), so timings can differ from
+//! the RTDE cell's.
 
 use crate::expert::{ExpertAction, RopeView};
 use hitch_servo::motion::{DownPose, MotionParams, Plan};

@@ -180,6 +180,9 @@ impl ExpertParams {
     /// the slack of the turn through the nip before any load, and once more when the end still
     /// lies short of 505° (a route ended early by the pole's clearance). Strands that cannot pass through
     /// each other are what makes the dress safe; with soft contact it drags them through.
+    /// A rope already lying along the exit ray is not laid (`skip_laid`: most uncrossed seeds
+    /// of run N), and a chord may cover up to 150° (from an end lying far out the chord clears the
+    /// pole that far round: the uncrossed wrap reaches 290° in two chords; bench/README.md, run N).
     pub fn snug() -> ExpertParams {
         ExpertParams {
             tuck: [(0.062, 325f64.to_radians()), (0.058, 400f64.to_radians()), (0.056, 480f64.to_radians())],
@@ -513,7 +516,10 @@ impl Expert {
             }
             Phase::Lay if (self.straightened || self.p.skip_laid) && self.already_laid(v, &f) => {
                 // Pulled taut along the exit ray (or lying along it from the start): the
-                // standing part already lies where the lay would put it.
+                // standing part already lies where the lay would put it. (Also after a lay
+                // that missed its place but left the rope on the ray: the route starts afresh,
+                // unjittered.)
+                self.attempt = 0;
                 self.phase = Some(Phase::Route(0));
                 return self.plan(v, keypoints);
             }

@@ -36,7 +36,7 @@ fn the_snug_expert_ties_a_crossed_rope_that_holds() {
     let phases: Vec<&str> = ep["steps"].as_array().unwrap().iter().filter_map(|s| s["action"]["phase"].as_str()).collect();
     assert_eq!(phases.first(), Some(&"straighten"), "{phases:?}");
     assert_eq!(phases.last(), Some(&"dress"), "{phases:?}");
-    assert!((1..=2).contains(&phases.iter().filter(|p| **p == "dress").count()), "{phases:?}");
+    assert_eq!(phases.iter().filter(|p| **p == "dress").count(), 1, "seed 12 is dressed once (its end lies past 505°): {phases:?}");
     assert!(!phases.contains(&"lay"), "the straighten laid the standing part: {phases:?}");
     assert_eq!(e.holds, Some(true), "seed 12: {:?}", e.holds_reasons);
 }

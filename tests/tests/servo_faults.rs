@@ -127,7 +127,7 @@ fn servo_completes_an_action_and_stops_when_the_command_source_dies() {
             pump(&mut truth, &mut statuses);
         }
     };
-    // Into the transport, where the arm moves fastest (minimum-jerk peak at mid-segment).
+    // Into the transport, the rope in the gripper (minimum-jerk peak at mid-segment).
     std::thread::sleep(Duration::from_millis(300));
     pump(&mut truth, &mut statuses);
     let t_kill_ns = monotonic_ns();
@@ -254,7 +254,7 @@ fn a_servo_killed_or_terminated_mid_motion_leaves_the_arm_still_and_never_resume
             drain(gt, st, truth, statuses);
         }
     };
-    // An action from a live source, into its transport (where the arm moves fastest).
+    // An action from a live source, into its transport (the rope in the gripper).
     let start_transport = |truth: &mut Vec<SimGroundTruthV1>, statuses: &mut Vec<ExecutionStatusV1>| -> Guard {
         statuses.clear();
         let (pick, place) = pick_place(truth.last().unwrap());

@@ -57,7 +57,8 @@ impl Default for MotionParams {
             approach_speed_m_s: 0.08,
             yaw_rate_rad_s: 1.5,
             // 0.5 m/s² left joint 3 at 1.69 rad/s² (limit 1.4 × 1.2) on 2 of 30 demonstration
-            // episodes (crossed seeds 10, 14): the Cartesian bound is not a joint bound.
+            // episodes (crossed seeds 10, 14): the Cartesian bound is not a joint bound (the free
+            // moves' 0.5 m/s² below relies on `fit_to_joint_limits`, which stretches them).
             accel_m_s2: 0.4,
             yaw_accel_rad_s2: 0.75,
             close_s: 0.5,
@@ -399,7 +400,7 @@ mod tests {
     #[test]
     fn a_plan_too_fast_for_the_joints_is_stretched_until_every_cycle_passes() {
         let q0 = rt_config::SimConfig::default().q_initial_rad;
-        // Five times the speeds and ten times the accelerations the defaults allow.
+        // Five times the speeds and ten to twelve times the accelerations the defaults allow.
         let p = MotionParams { speed_m_s: 1.0, free_speed_m_s: 2.5, yaw_rate_rad_s: 7.5, accel_m_s2: 4.0, free_accel_m_s2: 6.0, yaw_accel_rad_s2: 7.5, free_yaw_accel_rad_s2: 12.0, ..MotionParams::default() };
         let mut plan = Plan::new(start(), [0.7, 0.0, 0.005], 0.3, 1.2, [0.8, 0.2, 0.005], &p).unwrap();
         assert!(all_samples_pass(&plan, &q0, 1.0).is_err(), "the test needs a plan that fails");
@@ -460,8 +461,16 @@ mod tests {
                     // As the servo executes it: fitted to the joint limits first (the free
                     // moves' Cartesian bounds are not joint bounds everywhere).
                     let mut plan = Plan::new(s0, pick, grasp_yaw, theta, place, &p).unwrap();
+                    let planned: Vec<f64> = plan.segments().iter().map(|s| s.duration_s).collect();
                     if plan.fit_to_joint_limits(&m, &q0, dt, 1.0).unwrap() > 0 {
                         stretched += 1;
+                    }
+                    // Near the rope the plan's own bounds hold the joints: only the free moves
+                    // are ever stretched, the rope's motion keeps its planned timing.
+                    for (s, t) in plan.segments().iter().zip(&planned) {
+                        if !matches!(s.phase, ExecPhase::PreGrasp | ExecPhase::Return) {
+                            assert_eq!(s.duration_s, *t, "{:?} stretched: pick {pick:?} place {place:?} yaw {grasp_yaw} θ {theta}", s.phase);
+                        }
                     }
                     let (mut q, mut qd) = (q0, [0.0; 6]);
                     let mut t = 0.0;
