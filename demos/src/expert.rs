@@ -91,6 +91,8 @@ pub struct ExpertParams {
     /// Most rotation of the route one chord may cover, round the pole and (smaller: the end
     /// goes in under the standing part gently) past the end of the wrap.
     pub max_chord_rad: f64,
+    /// The same after a straighten (the rope taut along the exit ray, the end far out).
+    pub max_chord_taut_rad: f64,
     pub max_tuck_chord_rad: f64,
     /// Dress: the end is pulled radially out by this much, m, and on round (wrap sense) by
     /// `dress_round_rad`.
@@ -146,6 +148,7 @@ impl Default for ExpertParams {
             tuck: [(0.062, 325f64.to_radians()), (0.060, 365f64.to_radians()), (0.058, 410f64.to_radians())],
             route_step_rad: 10f64.to_radians(),
             max_chord_rad: 130f64.to_radians(),
+            max_chord_taut_rad: 130f64.to_radians(),
             max_tuck_chord_rad: 50f64.to_radians(),
             // Off: pulling the end out through the nip (straight or twisted) drags the strands
             // through each other in soft rope–rope contact (monitor 0.5–3.9 mm, seeds 7, 9); on
@@ -182,7 +185,8 @@ impl ExpertParams {
     /// each other are what makes the dress safe; with soft contact it drags them through.
     /// A rope already lying along the exit ray is not laid (`skip_laid`: most uncrossed seeds
     /// of run N), and a chord may cover up to 150° (from an end lying far out the chord clears the
-    /// pole that far round: the uncrossed wrap reaches 290° in two chords; bench/README.md, run N).
+    /// pole that far round: the uncrossed wrap reaches 290° in two chords; bench/README.md, run N),
+    /// 130° after a straighten.
     pub fn snug() -> ExpertParams {
         ExpertParams {
             tuck: [(0.062, 325f64.to_radians()), (0.058, 400f64.to_radians()), (0.056, 480f64.to_radians())],
@@ -196,6 +200,10 @@ impl ExpertParams {
             dress_until_rad: 505f64.to_radians(),
             skip_laid: true,
             max_chord_rad: 150f64.to_radians(),
+            // Not after a straighten: from the taut rope's end a 150° chord dragged the rope
+            // round, and 3 of 21 crossed seeds (10, 28, 38) ended without the nip; at 130° all
+            // three hold (bench/README.md, run N).
+            max_chord_taut_rad: 130f64.to_radians(),
             ..ExpertParams::default()
         }
     }
@@ -545,7 +553,8 @@ impl Expert {
                 };
                 let mut best = None;
                 for (j, w) in route.iter().enumerate().skip(first) {
-                    let limit = if w.1 > self.p.wrap_to_rad + 1e-9 { self.p.max_tuck_chord_rad } else { self.p.max_chord_rad };
+                    let max_chord = if self.straightened { self.p.max_chord_taut_rad } else { self.p.max_chord_rad };
+                    let limit = if w.1 > self.p.wrap_to_rad + 1e-9 { self.p.max_tuck_chord_rad } else { max_chord };
                     if w.1 - a_end > limit {
                         break;
                     }
@@ -925,6 +934,28 @@ mod tests {
         let mut ex = Expert::new(ExpertParams::default(), 3);
         assert_eq!(ex.next_action(&curled(false)).unwrap().unwrap().phase, Phase::Lay);
         assert!(ExpertParams::snug().skip_laid && !ExpertParams::default().skip_laid);
+    }
+
+    #[test]
+    fn after_a_straighten_a_chord_covers_at_most_the_taut_limit() {
+        let p = ExpertParams { skip_laid: true, max_chord_rad: 170f64.to_radians(), max_chord_taut_rad: 100f64.to_radians(), ..ExpertParams::default() };
+        let chord_deg = |ex: &mut Expert, v: &RopeView| {
+            let f = ex.frame(v);
+            let a_end = unwrapped_alpha(v, &f).last().unwrap().1;
+            let a = ex.next_action(v).unwrap().unwrap();
+            assert!(matches!(a.phase, Phase::Route(_)), "{:?}", a.phase);
+            (ex.target.unwrap().1 - a_end).to_degrees()
+        };
+        // Straightened (crossed, then taut): the first chord stays within 100°.
+        let mut ex = Expert::new(p, 3);
+        assert_eq!(ex.next_action(&curled(true)).unwrap().unwrap().phase, Phase::Straighten);
+        ex.observe(&curled(false)).unwrap();
+        let taut = chord_deg(&mut ex, &curled(false));
+        assert!(taut <= 100.0 + 1e-9, "{taut}°");
+        // The same rope never straightened: the wider limit, and the chord goes further round.
+        let mut ex = Expert::new(p, 3);
+        let free = chord_deg(&mut ex, &curled(false));
+        assert!(free > taut + 10.0 && free <= 170.0 + 1e-9, "{free}° vs {taut}°");
     }
 
     #[test]
