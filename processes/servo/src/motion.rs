@@ -139,6 +139,12 @@ fn wrap_pi(a: f64) -> f64 {
     (a + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI
 }
 
+/// The free moves: observation pose → above the pick, and back from above the place (gripper
+/// open, the rope untouched), timed by the `free_*` limits.
+pub fn is_free_move(phase: ExecPhase) -> bool {
+    matches!(phase, ExecPhase::PreGrasp | ExecPhase::Return)
+}
+
 impl Plan {
     /// `start`: the TCP now (the observation pose); the plan ends back there.
     pub fn new(start: DownPose, pick_m: [f64; 3], grasp_yaw_rad: f64, theta_rad: f64, place_m: [f64; 3], p: &MotionParams) -> Result<Plan, PlanError> {
@@ -167,8 +173,7 @@ impl Plan {
         let mut push = |phase, from: DownPose, to: DownPose, speed: f64, closed: bool, dwell_s: f64| {
             let d = ((0..3).map(|i| (to.p_m[i] - from.p_m[i]).powi(2)).sum::<f64>()).sqrt();
             let dyaw = (to.yaw_rad - from.yaw_rad).abs();
-            let free = matches!(phase, ExecPhase::PreGrasp | ExecPhase::Return);
-            let (accel, yaw_accel) = if free { (p.free_accel_m_s2, p.free_yaw_accel_rad_s2) } else { (p.accel_m_s2, p.yaw_accel_rad_s2) };
+            let (accel, yaw_accel) = if is_free_move(phase) { (p.free_accel_m_s2, p.free_yaw_accel_rad_s2) } else { (p.accel_m_s2, p.yaw_accel_rad_s2) };
             // Minimum jerk peaks at 1.875× the mean speed and at 5.774·D/T² in acceleration:
             // size the duration for both peaks, in translation and in yaw.
             let t = (1.875 * d / speed)
@@ -436,7 +441,7 @@ mod tests {
             t += dt;
             let s = plan.sample(t);
             let v = ((0..3).map(|i| (s.pose.p_m[i] - prev.p_m[i]).powi(2)).sum::<f64>()).sqrt() / dt;
-            let limit = if matches!(s.phase, ExecPhase::PreGrasp | ExecPhase::Return) { p.free_speed_m_s } else { p.speed_m_s };
+            let limit = if is_free_move(s.phase) { p.free_speed_m_s } else { p.speed_m_s };
             assert!(v <= limit * 1.01, "TCP speed {v} at t {t} ({:?})", s.phase);
             // Margin 1.0: within the UR10e's speed and acceleration limits at every cycle.
             (q, qd) = joint_target(&m, &s.pose, &q, &qd, dt, 1.0).unwrap_or_else(|e| panic!("t {t}: {e}"));
@@ -468,7 +473,7 @@ mod tests {
                     // Near the rope the plan's own bounds hold the joints: only the free moves
                     // are ever stretched, the rope's motion keeps its planned timing.
                     for (s, t) in plan.segments().iter().zip(&planned) {
-                        if !matches!(s.phase, ExecPhase::PreGrasp | ExecPhase::Return) {
+                        if !is_free_move(s.phase) {
                             assert_eq!(s.duration_s, *t, "{:?} stretched: pick {pick:?} place {place:?} yaw {grasp_yaw} θ {theta}", s.phase);
                         }
                     }
