@@ -47,10 +47,12 @@ pub struct ControllerConfig {
 }
 
 impl Default for ControllerConfig {
+    #[allow(clippy::approx_constant)]
     fn default() -> Self {
         ControllerConfig {
             cycle_s: 0.002,
-            // Elbow up, tool pointing down over the table in front of the base.
+            // Elbow up, tool pointing down over the table in front of the base. (−1.570796, not
+            // FRAC_PI_2: recorded runs start from this exact pose.)
             q_initial_rad: [0.0, -1.9, 1.9, -1.570_796, -1.570_796, 0.0],
             servo_accel_rad_s2: 15.0,
             max_target_speed_rad_s: 20.0,

@@ -629,6 +629,9 @@ pub fn segment_segment_distance(p1: &Point3<f64>, q1: &Point3<f64>, p2: &Point3<
 /// hole down to the table, then the rope lies in a curve of random curvature. `Crossed` adds one
 /// full loop so the rope crosses itself once (the later strand laid over). Rejected and redrawn
 /// while it would touch itself, the pole, or leave the table area.
+// 6.283, not TAU: every seed's initial rope was drawn with it (the recorded episodes, the
+// tests' seeds); the exact constant would move them all.
+#[allow(clippy::approx_constant)]
 fn initial_centreline(rope: &RopeParams, lay: &Layout, stratum: InitialStratum, rng: &mut SplitMix64) -> Option<Vec<[f64; 3]>> {
     let n = rope.segments;
     let seg = rope.segment_m();

@@ -450,6 +450,8 @@ mod tests {
         assert!(ur_kinematics::max_joint_step_rad(&q, &q0) < 1e-6, "back at the observation pose");
     }
 
+    // 1.5707: just inside θ's ±90° (the exact FRAC_PI_2 is the range's edge).
+    #[allow(clippy::approx_constant)]
     #[test]
     fn plans_stay_within_joint_speed_and_acceleration_limits_across_the_action_space() {
         let p = MotionParams::default();
