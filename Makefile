@@ -1,7 +1,7 @@
 # The two commands of the README. Both set the project up first (scripts/setup.sh: pinned
 # Python packages in .venv, ONNX Runtime and MuJoCo libraries in .native/), idempotently.
 
-.PHONY: run test setup bench
+.PHONY: run test setup bench train ablations eval
 
 ## The main job: the full process set, printing its latency summary.
 run:
@@ -24,3 +24,23 @@ bench:
 	./target/release/bench-bus-latency
 	./target/release/bench-perception
 	./target/release/bench-sim
+
+## Train the default policy (training/configs/d.toml) on demonstrations (DATA: `hitch demos`
+## directories or a compact .npz) and ship it: models/robohitch.onnx, .pt, .json (card), _loss.png.
+DATA ?= runs/demos
+train:
+	./scripts/setup.sh
+	.venv/bin/python -m robohitch_training.train --config training/configs/d.toml --data $(DATA) --out runs/training/robohitch --ship models
+
+## Ablations A-C on the same data and split, and the loss curves of A-D on one PNG.
+ablations:
+	./scripts/setup.sh
+	for v in a b c; do .venv/bin/python -m robohitch_training.train --config training/configs/$$v.toml --data $(DATA) --out runs/training/ablations --ship runs/training/ablations/models || exit 1; done
+	.venv/bin/python -m robohitch_training.curves --out models/ablations_loss.png runs/training/ablations/ablation_A_result.json runs/training/ablations/ablation_B_result.json runs/training/ablations/ablation_C_result.json runs/training/robohitch/robohitch_result.json
+
+## Closed-loop evaluation of the shipped model on 50 held-out seeds (10001-10050).
+TRIALS ?= 50
+eval:
+	./scripts/setup.sh
+	cargo build --release --locked -p hitch
+	./target/release/hitch eval --trials $(TRIALS) --seed 10001 --out runs/eval/model

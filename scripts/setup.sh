@@ -21,6 +21,15 @@ if ! cmp -s scripts/requirements.txt "$stamp" 2>/dev/null; then
   "$venv/bin/python" -m pip install --quiet --disable-pip-version-check -r scripts/requirements.txt
   cp scripts/requirements.txt "$stamp"
 fi
+# The policy's training package (training/: torch, onnx, …), installed editable.
+tstamp="$venv/.robohitch-training-requirements"
+if ! cmp -s training/requirements.txt "$tstamp" 2>/dev/null || [ ! -f "$venv/.robohitch-training-installed" ]; then
+  echo "[setup] installing the training package (training/requirements.txt; torch is large, pip caches it)"
+  "$venv/bin/python" -m pip install --quiet --disable-pip-version-check -r training/requirements.txt
+  "$venv/bin/python" -m pip install --quiet --disable-pip-version-check --no-deps --no-build-isolation -e training
+  cp training/requirements.txt "$tstamp"
+  touch "$venv/.robohitch-training-installed"
+fi
 
 mkdir -p "$native"
 site="$("$venv/bin/python" -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')"

@@ -7,3 +7,5 @@ cd "$(dirname "${BASH_SOURCE[0]}")/.."
 export IOX2_LOG_LEVEL="${IOX2_LOG_LEVEL:-Error}"
 cargo build --locked --workspace --bins
 cargo test --locked --workspace
+# The policy's training package: model properties, ONNX parity, a tiny training run (training/tests).
+.venv/bin/python -m pytest -q -p no:cacheprovider training/tests

@@ -107,7 +107,7 @@ fn main() {
             sim.rope_rest = r;
         }
         cfg = sim;
-        let mut dc = hitch_demos::episode::DemoConfig { expert: params, ..hitch_demos::episode::DemoConfig::new(cfg.clone(), full.perception) };
+        let mut dc = hitch_demos::episode::DemoConfig { expert: params, ..hitch_demos::episode::DemoConfig::new(cfg.clone(), full.perception, &full.policy) };
         // PULL_ALPHA_DEG: the snug pull's load point round the turn.
         if let Some(v) = envf("PULL_ALPHA_DEG") {
             dc.pull.load = hitch_sim::hitch_test::Load::Turn { alpha_rad: v.to_radians() };

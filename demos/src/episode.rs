@@ -8,14 +8,15 @@
 //! the pull test: holds. Format: `docs/demos-format.md`.
 
 use crate::cell::ActionOutcome;
-use crate::expert::{diagram, Expert, ExpertAction, ExpertParams};
+use crate::expert::{diagram, Expert, ExpertAction, ExpertParams, RopeView};
 use crate::rtde_cell::{RtdeCell, RtdeCellError};
 use hitch_npy::npz::NpzWriter;
 use hitch_perception::RopeEstimator;
 use hitch_servo::motion::MotionParams;
 use hitch_sim::camera::{DepthNoise, Renderer, Scene};
 use hitch_sim::world::World;
-use rt_config::{InitialStratum, PerceptionConfig, SimConfig};
+use hitch_policy::{ActionSpace, Camera};
+use rt_config::{InitialStratum, PerceptionConfig, PolicyConfig, SimConfig};
 use serde::Serialize;
 use shared_types::{KeypointSetV1, KeypointStatus, RgbdFrameV1, IMAGE_HEIGHT_PX, IMAGE_WIDTH_PX};
 use std::path::{Path, PathBuf};
@@ -23,7 +24,9 @@ use std::time::Instant;
 use thiserror::Error;
 
 pub const FORMAT: &str = "robohitch-demos";
-pub const FORMAT_VERSION: u32 = 1;
+/// 2: the expert's actions are quantized to the policy's action space (`action_space` in
+/// `episode.json`; labels are what the arm executed, the expert's own values beside them).
+pub const FORMAT_VERSION: u32 = 2;
 
 #[derive(Debug, Clone)]
 pub struct DemoConfig {
@@ -31,8 +34,9 @@ pub struct DemoConfig {
     pub perception: PerceptionConfig,
     pub expert: ExpertParams,
     pub motion: MotionParams,
-    /// N_r: θ ∈ [−90°, 90°] in this many equal bins.
-    pub rotation_bins: u32,
+    /// The policy's action space: every expert action is quantized to it and executed so, as
+    /// the policy would output it.
+    pub action_space: ActionSpace,
     /// Rope settling after each action, s of sim time.
     pub settle_s: f64,
     /// An episode ends (not formed) after this many actions.
@@ -50,7 +54,7 @@ pub struct DemoConfig {
 }
 
 impl DemoConfig {
-    pub fn new(sim: SimConfig, perception: PerceptionConfig) -> DemoConfig {
+    pub fn new(sim: SimConfig, perception: PerceptionConfig, policy: &PolicyConfig) -> DemoConfig {
         DemoConfig {
             expert: ExpertParams::for_sim(&sim),
             pull: match sim.rope_contact {
@@ -60,7 +64,7 @@ impl DemoConfig {
             sim,
             perception,
             motion: crate::cell::expert_motion(),
-            rotation_bins: 9,
+            action_space: ActionSpace::from_config(policy),
             settle_s: 0.5,
             max_actions: 12,
             pull_test: true,
@@ -79,6 +83,8 @@ pub enum EpisodeError {
     Camera(hitch_sim::camera::CameraError),
     #[error("writing the dataset: {0}")]
     Write(String),
+    #[error("action source: {0}")]
+    Source(String),
 }
 
 impl From<hitch_npy::NpyError> for EpisodeError {
@@ -92,39 +98,42 @@ impl From<std::io::Error> for EpisodeError {
     }
 }
 
-/// θ's bin: [−90°, 90°] in `n` equal bins (±90° fall in the end bins).
-pub fn rotation_bin(theta_rad: f64, n: u32) -> u32 {
-    let u = (theta_rad + std::f64::consts::FRAC_PI_2) / std::f64::consts::PI;
-    ((u * n as f64).floor().max(0.0) as u32).min(n - 1)
-}
-
-/// Centre of bin `b` (what a policy predicting that bin executes).
-pub fn rotation_bin_centre(b: u32, n: u32) -> f64 {
-    -std::f64::consts::FRAC_PI_2 + (b as f64 + 0.5) * std::f64::consts::PI / n as f64
-}
-
 /// Pixel of a base-frame point in a frame (pinhole; the sim camera has no distortion).
 pub fn project(frame: &RgbdFrameV1, p_base: [f64; 3]) -> Option<[f64; 2]> {
     use hitch_perception::segment::{project, to_camera};
     project(&frame.intrinsics, to_camera(&frame.base_from_camera, p_base))
 }
 
+/// One action's labels. With `quantized` (the rule), `pick_index`, `rotation_bin` and
+/// `place_cell` are the policy's outputs for it and `pick_m`, `grasp_yaw_rad`, `theta_rad`,
+/// `place_m`, `place_pixel_uv` what the arm executed for them; the `expert_*` values are the
+/// expert's own continuous action. Without (no valid keypoints, or a place outside the grid:
+/// counted in the summary) the expert's action ran as it was and the step is no training label.
 #[derive(Debug, Clone, Serialize)]
 pub struct ActionLabel {
     pub phase: &'static str,
+    pub quantized: bool,
+    /// Why the action could not be quantized.
+    pub quantize_error: Option<String>,
     /// Index into this observation's keypoints of the one nearest the expert's pick point.
     pub pick_index: Option<u32>,
     pub pick_keypoint_distance_m: Option<f64>,
     /// The nearest keypoint is farther than `pick_label_max_m` (or there are none).
     pub pick_flagged: bool,
     pub pick_m: [f64; 3],
+    pub expert_pick_m: [f64; 3],
     pub pick_arc_m: f64,
     pub grasp_yaw_rad: f64,
     pub theta_rad: f64,
+    pub expert_theta_rad: f64,
     pub rotation_bin: u32,
     pub place_m: [f64; 3],
-    /// Place point in this observation's image (u right, v down, px).
+    pub expert_place_m: [f64; 3],
+    /// Place point in this observation's image (u right, v down, px): the place cell's centre.
     pub place_pixel_uv: Option<[f64; 2]>,
+    pub expert_place_pixel_uv: Option<[f64; 2]>,
+    /// [row, column] in the place grid.
+    pub place_cell: Option<[u32; 2]>,
     pub held: bool,
     pub min_segment_distance_m: f64,
 }
@@ -151,7 +160,11 @@ pub struct StepRecord {
     pub t_sim_s: f64,
     /// True on the observation after the last action (no action follows).
     pub done: bool,
+    /// The expert's action and its labels (demonstrations).
     pub action: Option<ActionLabel>,
+    /// The learned policy's decision (evaluation).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub decision: Option<DecisionRecord>,
     /// Ground truth at this observation (analysis only, never a policy input).
     pub checker: Option<CheckerState>,
 }
@@ -173,6 +186,8 @@ pub struct EpisodeSummary {
     pub episode: u32,
     pub seed: u64,
     pub stratum: &'static str,
+    /// "expert" or "model".
+    pub policy: &'static str,
     pub dir: String,
     pub actions: u32,
     pub retries: u32,
@@ -184,6 +199,8 @@ pub struct EpisodeSummary {
     pub pull_slip_m: Option<f64>,
     pub stop: Option<String>,
     pub flagged_picks: u32,
+    /// Actions the policy's action space could not express (they ran unquantized).
+    pub unquantized_actions: u32,
     pub max_pick_keypoint_distance_m: Option<f64>,
     pub min_segment_distance_m: f64,
     pub sim_s: f64,
@@ -209,7 +226,7 @@ fn checker_state(w: &World) -> Option<CheckerState> {
     })
 }
 
-struct Observer {
+pub struct Observer {
     renderer: Renderer,
     scene: Scene,
     frame: Box<RgbdFrameV1>,
@@ -270,20 +287,6 @@ impl Observer {
         k.positions_base_m[..k.count as usize].iter().map(|p| [p[0] as f64, p[1] as f64, p[2] as f64]).collect()
     }
 
-    fn nearest_keypoint(&self, p: [f64; 3]) -> Option<(u32, f64)> {
-        let k = &self.keypoints;
-        if k.status_code() != KeypointStatus::Valid {
-            return None;
-        }
-        (0..k.count as usize)
-            .map(|i| {
-                let q = k.positions_base_m[i];
-                let d = ((q[0] as f64 - p[0]).powi(2) + (q[1] as f64 - p[1]).powi(2) + (q[2] as f64 - p[2]).powi(2)).sqrt();
-                (i as u32, d)
-            })
-            .min_by(|a, b| a.1.total_cmp(&b.1))
-    }
-
     fn write(&self, path: &Path, w: &World) -> Result<(), EpisodeError> {
         let k = &self.keypoints;
         let n = if k.status_code() == KeypointStatus::Valid { k.count as usize } else { 0 };
@@ -312,8 +315,173 @@ impl Observer {
     }
 }
 
-/// Runs one episode; with `dir`, records it there (`episode.json` written last).
+/// What the arm runs for one action.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Executed {
+    pub pick_m: [f64; 3],
+    pub grasp_yaw_rad: f64,
+    pub theta_rad: f64,
+    pub place_m: [f64; 3],
+}
+
+/// What the learned policy decided at one observation (`hitch eval`).
+#[derive(Debug, Clone, Serialize)]
+pub struct DecisionRecord {
+    pub pick_index: u32,
+    pub pick_probs: Vec<f32>,
+    pub rotation_bin: u32,
+    pub theta_rad: f64,
+    /// [row, column] of the place grid, and its centre pixel.
+    pub place_cell: [u32; 2],
+    pub place_uv: [f64; 2],
+    pub place_m: [f64; 3],
+    pub pick_m: [f64; 3],
+    pub grasp_yaw_rad: f64,
+    pub place_prob: f32,
+    pub done_prob: f32,
+    /// Wall time of the model's run, ms.
+    pub infer_ms: f64,
+    pub held: bool,
+    pub min_segment_distance_m: f64,
+}
+
+/// The next step of an action source at an observation.
+pub enum Next {
+    Act { run: Executed, label: Option<ActionLabel>, decision: Option<DecisionRecord> },
+    /// Finished (the expert's tie is complete, or the policy's done classifier fired).
+    Done,
+    /// Cannot go on (reason recorded as the episode's `stop`).
+    Stop(String),
+}
+
+/// What chooses the actions of an episode: the scripted expert (demonstrations) or the learned
+/// policy (evaluation). One observation in, one action (or done) out.
+pub trait ActionSource {
+    /// "expert" or "model".
+    fn name(&self) -> &'static str;
+    /// The action for this observation (`view` is ground truth: only the expert reads it).
+    fn next(&mut self, cfg: &DemoConfig, obs: &Observer, view: &RopeView) -> Next;
+    /// After the action ran and the rope settled (the expert checks its phase took).
+    fn after(&mut self, view: &RopeView) -> Result<(), String>;
+    fn actions(&self) -> u32;
+    fn retries(&self) -> u32;
+    /// The wrap sense it tied in, when it knows it.
+    fn sense(&self) -> Option<f64>;
+}
+
+/// The expert, quantized to the policy's action space.
+pub struct ExpertSource(pub Expert);
+
+impl ActionSource for ExpertSource {
+    fn name(&self) -> &'static str {
+        "expert"
+    }
+    fn next(&mut self, cfg: &DemoConfig, obs: &Observer, view: &RopeView) -> Next {
+        let kps = obs.keypoint_positions();
+        match self.0.next_action_with(view, Some(&kps)) {
+            Ok(Some(a)) => {
+                let (label, a) = quantize(cfg, obs, &a);
+                Next::Act { run: Executed { pick_m: a.pick_m, grasp_yaw_rad: a.grasp_yaw_rad, theta_rad: a.theta_rad, place_m: a.place_m }, label: Some(label), decision: None }
+            }
+            Ok(None) => Next::Done,
+            Err(e) => Next::Stop(format!("{e:?}")),
+        }
+    }
+    fn after(&mut self, view: &RopeView) -> Result<(), String> {
+        self.0.observe(view).map_err(|e| format!("{e:?}"))
+    }
+    fn actions(&self) -> u32 {
+        self.0.actions
+    }
+    fn retries(&self) -> u32 {
+        self.0.retries
+    }
+    fn sense(&self) -> Option<f64> {
+        self.0.sense()
+    }
+}
+
+/// The learned policy (ONNX through ONNX Runtime, the inference process's code), seeing only
+/// what the policy sees: the RGB frame and the keypoint set.
+pub struct ModelSource {
+    pub model: hitch_policy::PolicyModel,
+    out: hitch_policy::Inference,
+    actions: u32,
+}
+
+impl ModelSource {
+    pub fn new(model: hitch_policy::PolicyModel) -> ModelSource {
+        let out = hitch_policy::Inference::new(&model.space);
+        ModelSource { model, out, actions: 0 }
+    }
+}
+
+impl ActionSource for ModelSource {
+    fn name(&self) -> &'static str {
+        "model"
+    }
+    fn next(&mut self, cfg: &DemoConfig, obs: &Observer, _view: &RopeView) -> Next {
+        let k = &obs.keypoints;
+        let n = hitch_policy::model::N_KEYPOINTS;
+        if k.status_code() != KeypointStatus::Valid || k.count as usize != n {
+            return Next::Stop(format!("perception: {} ({} keypoints): no observation the policy can act on", k.status_code().describe(), k.count));
+        }
+        let o = hitch_policy::Observation {
+            rgb: &obs.frame.rgb[..],
+            keypoints_m: &k.positions_base_m[..n],
+            keypoint_uv: &k.pixel_uv[..n],
+            grasp_yaw_rad: &k.grasp_yaw_rad[..n],
+            camera: Camera { intrinsics: &obs.frame.intrinsics, base_from_camera: &obs.frame.base_from_camera, table_z_m: cfg.perception.table_z_m },
+        };
+        let t0 = Instant::now();
+        let d = self.model.decide(&o, &mut self.out);
+        let infer_ms = t0.elapsed().as_secs_f64() * 1e3;
+        match d {
+            Ok(hitch_policy::Decision::Done { .. }) => Next::Done,
+            Ok(hitch_policy::Decision::Act { action: a, place_prob, done_prob, .. }) => {
+                self.actions += 1;
+                let rec = DecisionRecord {
+                    pick_index: a.pick_index,
+                    pick_probs: self.out.pick_probs().to_vec(),
+                    rotation_bin: a.rotation_bin,
+                    theta_rad: a.theta_rad,
+                    place_cell: [a.place_cell.row, a.place_cell.col],
+                    place_uv: a.place_uv,
+                    place_m: a.place_m,
+                    pick_m: a.pick_m,
+                    grasp_yaw_rad: a.grasp_yaw_rad,
+                    place_prob,
+                    done_prob,
+                    infer_ms,
+                    held: false,
+                    min_segment_distance_m: f64::NAN,
+                };
+                Next::Act { run: Executed { pick_m: a.pick_m, grasp_yaw_rad: a.grasp_yaw_rad, theta_rad: a.theta_rad, place_m: a.place_m }, label: None, decision: Some(rec) }
+            }
+            Err(e) => Next::Stop(format!("policy: {e}")),
+        }
+    }
+    fn after(&mut self, _view: &RopeView) -> Result<(), String> {
+        Ok(())
+    }
+    fn actions(&self) -> u32 {
+        self.actions
+    }
+    fn retries(&self) -> u32 {
+        0
+    }
+    fn sense(&self) -> Option<f64> {
+        None
+    }
+}
+
+/// Runs one expert episode; with `dir`, records it there (`episode.json` written last).
 pub fn run_episode(cfg: &DemoConfig, episode: u32, seed: u64, stratum: InitialStratum, dir: Option<&Path>) -> Result<EpisodeSummary, EpisodeError> {
+    run_episode_with(cfg, episode, seed, stratum, dir, &mut ExpertSource(Expert::new(cfg.expert, seed)))
+}
+
+/// Runs one episode with `source` choosing the actions.
+pub fn run_episode_with(cfg: &DemoConfig, episode: u32, seed: u64, stratum: InitialStratum, dir: Option<&Path>, source: &mut dyn ActionSource) -> Result<EpisodeSummary, EpisodeError> {
     let t_start = Instant::now();
     let mut timing = Timing::default();
     let mut sim = cfg.sim.clone();
@@ -322,13 +490,13 @@ pub fn run_episode(cfg: &DemoConfig, episode: u32, seed: u64, stratum: InitialSt
     let stratum = world.stratum;
     let mut cell = RtdeCell::start(world, sim.q_initial_rad, cfg.motion)?;
     let mut obs = Observer::new(&cfg.perception)?;
-    let mut expert = Expert::new(cfg.expert, seed);
     if let Some(d) = dir {
         std::fs::create_dir_all(d)?;
     }
     let mut steps: Vec<StepRecord> = Vec::new();
     let mut stop = None;
     let mut flagged = 0;
+    let mut unquantized = 0;
     let mut max_pick_d: Option<f64> = None;
     // Sim time before the first observation: the controller's first cycles, the rope at rest.
     cell.settle(cfg.settle_s)?;
@@ -351,38 +519,46 @@ pub fn run_episode(cfg: &DemoConfig, episode: u32, seed: u64, stratum: InitialSt
             t_sim_s: cell.world.time_s(),
             done: false,
             action: None,
+            decision: None,
             checker: checker_state(&cell.world),
         };
-        let next = if expert.actions >= cfg.max_actions {
+        let next = if source.actions() >= cfg.max_actions {
             stop = Some(format!("{} actions without finishing", cfg.max_actions));
-            None
+            Next::Done
         } else {
-            let kps = obs.keypoint_positions();
-            match expert.next_action_with(&crate::cell::view(&cell.world), Some(&kps)) {
-                Ok(a) => a,
-                Err(e) => {
-                    stop = Some(format!("{e:?}"));
-                    None
-                }
+            source.next(cfg, &obs, &crate::cell::view(&cell.world))
+        };
+        let (run, label, decision) = match next {
+            Next::Act { run, label, decision } => (run, label, decision),
+            Next::Done => {
+                rec.done = true;
+                steps.push(rec);
+                break;
+            }
+            Next::Stop(why) => {
+                stop = Some(why);
+                rec.done = true;
+                steps.push(rec);
+                break;
             }
         };
-        let Some(a) = next else {
-            rec.done = true;
-            steps.push(rec);
-            break;
-        };
-        let label = label_of(cfg, &obs, &a);
-        if label.pick_flagged {
-            flagged += 1;
+        if let Some(label) = &label {
+            if label.pick_flagged {
+                flagged += 1;
+            }
+            if !label.quantized {
+                unquantized += 1;
+            }
+            if let Some(d) = label.pick_keypoint_distance_m {
+                max_pick_d = Some(max_pick_d.map_or(d, |m: f64| m.max(d)));
+            }
         }
-        if let Some(d) = label.pick_keypoint_distance_m {
-            max_pick_d = Some(max_pick_d.map_or(d, |m: f64| m.max(d)));
-        }
-        let outcome: ActionOutcome = match cell.run(&a, cfg.settle_s) {
+        let outcome: ActionOutcome = match cell.run(&run, cfg.settle_s) {
             Ok(o) => o,
             Err(RtdeCellError::Action(why)) => {
                 stop = Some(format!("servo: {why}"));
-                rec.action = Some(label);
+                rec.action = label;
+                rec.decision = decision;
                 steps.push(rec);
                 // The observation after a refused action is the episode's last.
                 obs.observe(&cell, &sim, seed, &mut timing)?;
@@ -400,25 +576,29 @@ pub fn run_episode(cfg: &DemoConfig, episode: u32, seed: u64, stratum: InitialSt
                     t_sim_s: cell.world.time_s(),
                     done: true,
                     action: None,
+                    decision: None,
                     checker: checker_state(&cell.world),
                 });
                 break;
             }
             Err(e) => return Err(e.into()),
         };
-        rec.action = Some(ActionLabel { held: outcome.held, min_segment_distance_m: outcome.min_segment_distance_m, ..label });
+        rec.action = label.map(|l| ActionLabel { held: outcome.held, min_segment_distance_m: outcome.min_segment_distance_m, ..l });
+        rec.decision = decision.map(|d| DecisionRecord { held: outcome.held, min_segment_distance_m: outcome.min_segment_distance_m, ..d });
         steps.push(rec);
-        if let Err(e) = expert.observe(&crate::cell::view(&cell.world)) {
-            stop = Some(format!("{e:?}"));
+        if let Err(e) = source.after(&crate::cell::view(&cell.world)) {
+            stop = Some(e);
         }
     }
     timing.physics_s = cell.physics_s;
     let min_d = cell.min_segment_distance_m;
-    let sense = expert.sense().unwrap_or(1.0);
     let mut world = cell.finish();
     // The pole as laid out for this seed (jittered): ground truth for analysis.
     let pole = *world.layout();
-    let formed = diagram(&crate::cell::view(&world)).is_some_and(|d| d.valid && d.half_hitch);
+    let final_diagram = diagram(&crate::cell::view(&world));
+    let formed = final_diagram.as_ref().is_some_and(|d| d.valid && d.half_hitch);
+    // The wrap sense the pull test loads the turn in: the source's, else the winding's.
+    let sense = source.sense().unwrap_or_else(|| final_diagram.as_ref().map_or(1.0, |d| if d.winding_turns < 0.0 { -1.0 } else { 1.0 }));
     let (holds, reasons, pull_slip_m) = if cfg.pull_test && formed {
         let t0 = Instant::now();
         let lay = *world.layout();
@@ -438,15 +618,17 @@ pub fn run_episode(cfg: &DemoConfig, episode: u32, seed: u64, stratum: InitialSt
         episode,
         seed,
         stratum: stratum_name(stratum),
+        policy: source.name(),
         dir: dir.and_then(|d| d.file_name()).map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(),
-        actions: expert.actions,
-        retries: expert.retries,
+        actions: source.actions(),
+        retries: source.retries(),
         formed,
         holds,
         holds_reasons: reasons,
         pull_slip_m,
         stop,
         flagged_picks: flagged,
+        unquantized_actions: unquantized,
         max_pick_keypoint_distance_m: max_pick_d,
         min_segment_distance_m: min_d,
         sim_s: world.time_s(),
@@ -457,12 +639,13 @@ pub fn run_episode(cfg: &DemoConfig, episode: u32, seed: u64, stratum: InitialSt
             "format": FORMAT,
             "version": FORMAT_VERSION,
             "summary": &summary,
-            "rotation_bins": cfg.rotation_bins,
+            "action_space": { "rotation_bins": cfg.action_space.rotation_bins, "place_cell_px": cfg.action_space.cell_px, "place_origin_px": cfg.action_space.origin_px,
+                              "place_cells": cfg.action_space.cells, "place_height_m": cfg.action_space.place_height_m, "pick_depth_m": cfg.action_space.pick_depth_m, "table_z_m": cfg.perception.table_z_m },
             "image": { "width_px": IMAGE_WIDTH_PX, "height_px": IMAGE_HEIGHT_PX, "depth_unit_m": obs.frame.depth_unit_m,
                        "intrinsics": { "fx_px": obs.frame.intrinsics.fx_px, "fy_px": obs.frame.intrinsics.fy_px, "cx_px": obs.frame.intrinsics.cx_px, "cy_px": obs.frame.intrinsics.cy_px } },
-            "scenario": { "rope_diameter_m": sim.rope_diameter_m, "rope_length_m": sim.rope_length_m, "material": format!("{:?}", sim.rope_material).to_lowercase(), "background": format!("{:?}", sim.background).to_lowercase(),
+            "scenario": { "rope_diameter_m": sim.rope_diameter_m, "rope_length_m": sim.rope_length_m, "rope_segments": sim.rope_segments, "material": format!("{:?}", sim.rope_material).to_lowercase(), "background": format!("{:?}", sim.background).to_lowercase(),
                           "rope_contact": format!("{:?}", sim.rope_contact).to_lowercase(), "hole_height_m": sim.hole_height_m, "rope_friction": sim.rope_friction, "rope_rest": format!("{:?}", sim.rope_rest).to_lowercase(),
-                          "pole": { "xy_m": pole.pole_xy_m, "radius_m": pole.pole_radius_m, "exit_rad": pole.exit_angle_rad, "wrap_sense": expert.sense() } },
+                          "pole": { "xy_m": pole.pole_xy_m, "radius_m": pole.pole_radius_m, "exit_rad": pole.exit_angle_rad, "wrap_sense": source.sense() } },
             "steps": steps,
         });
         let tmp = d.join("episode.json.tmp");
@@ -472,23 +655,45 @@ pub fn run_episode(cfg: &DemoConfig, episode: u32, seed: u64, stratum: InitialSt
     Ok(summary)
 }
 
-fn label_of(cfg: &DemoConfig, obs: &Observer, a: &ExpertAction) -> ActionLabel {
-    let nearest = obs.nearest_keypoint(a.pick_m);
-    ActionLabel {
+/// The expert's action as the policy would output it (and its labels); the action the arm
+/// runs. Unquantizable (no keypoints, a place outside the grid): the expert's own action.
+fn quantize(cfg: &DemoConfig, obs: &Observer, a: &ExpertAction) -> (ActionLabel, ExpertAction) {
+    let k = &obs.keypoints;
+    let n = if k.status_code() == KeypointStatus::Valid { (k.count as usize).min(shared_types::KEYPOINT_CAPACITY) } else { 0 };
+    let cam = Camera { intrinsics: &obs.frame.intrinsics, base_from_camera: &obs.frame.base_from_camera, table_z_m: cfg.perception.table_z_m };
+    let nearest = hitch_policy::action_space::nearest(&k.positions_base_m[..n], a.pick_m);
+    let q = cfg.action_space.quantize(&cam, &k.positions_base_m[..n], &k.grasp_yaw_rad[..n], a.pick_m, a.theta_rad, a.place_m);
+    let mut label = ActionLabel {
         phase: a.phase.name(),
-        pick_index: nearest.map(|n| n.0),
+        quantized: q.is_ok(),
+        quantize_error: q.as_ref().err().map(|e| e.to_string()),
+        pick_index: nearest.map(|n| n.0 as u32),
         pick_keypoint_distance_m: nearest.map(|n| n.1),
         pick_flagged: nearest.is_none_or(|n| n.1 > cfg.pick_label_max_m),
         pick_m: a.pick_m,
+        expert_pick_m: a.pick_m,
         pick_arc_m: a.pick_arc_m,
         grasp_yaw_rad: a.grasp_yaw_rad,
         theta_rad: a.theta_rad,
-        rotation_bin: rotation_bin(a.theta_rad, cfg.rotation_bins),
+        expert_theta_rad: a.theta_rad,
+        rotation_bin: cfg.action_space.bin_of_theta(a.theta_rad),
         place_m: a.place_m,
+        expert_place_m: a.place_m,
         place_pixel_uv: project(&obs.frame, a.place_m),
+        expert_place_pixel_uv: project(&obs.frame, a.place_m),
+        place_cell: None,
         held: false,
         min_segment_distance_m: f64::NAN,
-    }
+    };
+    let Ok(q) = q else { return (label, *a) };
+    label.pick_m = q.pick_m;
+    label.grasp_yaw_rad = q.grasp_yaw_rad;
+    label.theta_rad = q.theta_rad;
+    label.rotation_bin = q.rotation_bin;
+    label.place_m = q.place_m;
+    label.place_pixel_uv = Some(q.place_uv);
+    label.place_cell = Some([q.place_cell.row, q.place_cell.col]);
+    (label, ExpertAction { pick_m: q.pick_m, grasp_yaw_rad: q.grasp_yaw_rad, theta_rad: q.theta_rad, place_m: q.place_m, ..*a })
 }
 
 /// The stratum of the episode with `seed`: odd seeds uncrossed, even seeds crossed (stratified,
@@ -516,9 +721,23 @@ pub struct Manifest {
     pub errors: Vec<(u32, String)>,
 }
 
-/// Generates `n` episodes (seeds `seed`, `seed + 1`, …) into `out` on `workers` threads;
+/// Generates `n` expert episodes (seeds `seed`, `seed + 1`, …) into `out` on `workers` threads;
 /// `progress(done, n, formed)` after each. The result does not depend on `workers`.
 pub fn generate(cfg: &DemoConfig, n: u32, seed: u64, out: &Path, workers: usize, progress: &(dyn Fn(u32, u32, u32) + Sync)) -> Result<Manifest, EpisodeError> {
+    let expert = |s: u64| -> Result<Box<dyn ActionSource>, String> { Ok(Box::new(ExpertSource(Expert::new(cfg.expert, s)))) };
+    generate_with(cfg, n, seed, out, workers, &expert, progress)
+}
+
+/// [`generate`] with the actions of episode seed `s` chosen by `source(s)`.
+pub fn generate_with(
+    cfg: &DemoConfig,
+    n: u32,
+    seed: u64,
+    out: &Path,
+    workers: usize,
+    source: &(dyn Fn(u64) -> Result<Box<dyn ActionSource>, String> + Sync),
+    progress: &(dyn Fn(u32, u32, u32) + Sync),
+) -> Result<Manifest, EpisodeError> {
     std::fs::create_dir_all(out)?;
     let next = std::sync::atomic::AtomicU32::new(0);
     let done = std::sync::atomic::AtomicU32::new(0);
@@ -532,7 +751,8 @@ pub fn generate(cfg: &DemoConfig, n: u32, seed: u64, out: &Path, workers: usize,
                     break;
                 }
                 let dir: PathBuf = out.join(format!("episode_{i:04}"));
-                let r = run_episode(cfg, i, seed + i as u64, stratum_of(&cfg.sim, seed + i as u64), Some(&dir));
+                let s_i = seed + i as u64;
+                let r = source(s_i).map_err(EpisodeError::Source).and_then(|mut src| run_episode_with(cfg, i, s_i, stratum_of(&cfg.sim, s_i), Some(&dir), src.as_mut()));
                 if matches!(&r, Ok(e) if e.formed) {
                     formed.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
                 }
@@ -560,22 +780,6 @@ pub fn generate(cfg: &DemoConfig, n: u32, seed: u64, out: &Path, workers: usize,
 #[cfg(test)]
 mod tests {
     use super::*;
-    use std::f64::consts::FRAC_PI_2;
-
-    #[test]
-    fn rotation_bins_cover_the_range_and_their_centres_map_back() {
-        for n in [1, 2, 9, 16] {
-            assert_eq!(rotation_bin(-FRAC_PI_2, n), 0);
-            assert_eq!(rotation_bin(FRAC_PI_2, n), n - 1);
-            for b in 0..n {
-                let c = rotation_bin_centre(b, n);
-                assert!((-FRAC_PI_2..=FRAC_PI_2).contains(&c));
-                assert_eq!(rotation_bin(c, n), b);
-            }
-        }
-        assert_eq!(rotation_bin(0.0, 9), 4);
-        assert_eq!(rotation_bin(-10.0, 9), 0, "clamped");
-    }
 
     #[test]
     fn a_point_on_the_optical_axis_projects_to_the_principal_point() {

@@ -40,7 +40,8 @@ pub fn summary(m: &Manifest) -> String {
     }
     let picks: u32 = m.episodes.iter().map(|e| e.actions).sum();
     let flagged: u32 = m.episodes.iter().map(|e| e.flagged_picks).sum();
-    out.push_str(&format!("pick labels: {picks} actions, {flagged} flagged (nearest keypoint > 2 cm from the expert's pick)\n"));
+    let unquantized: u32 = m.episodes.iter().map(|e| e.unquantized_actions).sum();
+    out.push_str(&format!("pick labels: {picks} actions, {flagged} flagged (nearest keypoint > 2 cm from the expert's pick); {unquantized} not in the policy's action space (ran unquantized)\n"));
     let t = |f: &dyn Fn(&crate::episode::Timing) -> f64| m.episodes.iter().map(|e| f(&e.timing)).sum::<f64>();
     let total = t(&|x| x.total_s);
     if total > 0.0 {

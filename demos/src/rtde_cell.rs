@@ -8,7 +8,7 @@
 //! demonstrations and for tests).
 
 use crate::cell::ActionOutcome;
-use crate::expert::ExpertAction;
+use crate::episode::Executed;
 use hitch_rtde::server::{Server, ServerConfig};
 use hitch_servo::motion::MotionParams;
 use hitch_servo::robot::{Command, Execution, LinkError, RobotLink};
@@ -204,7 +204,7 @@ impl RtdeCell {
 
     /// Executes one action through the servo side and RTDE, to completion (arm back at the
     /// observation pose and still), then lets the rope settle `settle_s`.
-    pub fn run(&mut self, a: &ExpertAction, settle_s: f64) -> Result<ActionOutcome, RtdeCellError> {
+    pub fn run(&mut self, a: &Executed, settle_s: f64) -> Result<ActionOutcome, RtdeCellError> {
         let t0 = self.world.time_s();
         let slips0 = self.world.slips;
         let d0 = self.min_segment_distance_m;

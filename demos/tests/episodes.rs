@@ -3,7 +3,7 @@
 //! consistent (labels against the recorded observation); an episode is the same whatever the
 //! number of workers (deterministic per seed). ~1 min in a debug build.
 
-use hitch_demos::episode::{generate, rotation_bin, DemoConfig};
+use hitch_demos::episode::{generate, DemoConfig};
 use hitch_npy::npz::read_member;
 use rt_config::{Config, SimConfig};
 use std::path::Path;
@@ -12,7 +12,7 @@ fn demo_config() -> DemoConfig {
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
     let cfg = Config::load(&root.join("configs/sim.toml")).expect("configs/sim.toml");
     let sim = SimConfig { mujoco_plugin_dir: root.join(".native/mujoco_plugin"), ..cfg.sim.clone() };
-    let mut d = DemoConfig::new(sim, cfg.perception.clone());
+    let mut d = DemoConfig::new(sim, cfg.perception.clone(), &cfg.policy);
     // The pull test is the sim crate's business (sim/tests/hitch.rs); here the recording.
     d.pull_test = false;
     d
@@ -60,19 +60,30 @@ fn two_workers_record_the_same_episodes_as_one_and_every_label_matches_its_obser
                 continue;
             }
             let act = &s["action"];
-            // The pick label is the keypoint of *this* observation nearest the expert's pick.
-            let pick: Vec<f64> = act["pick_m"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
+            // The pick label is the keypoint of *this* observation nearest the expert's pick,
+            // and the arm grasped that keypoint (the policy's action space).
+            let f = |key: &str| -> Vec<f64> { act[key].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect() };
+            assert_eq!(act["quantized"], true, "step {i}: {}", act["quantize_error"]);
+            let pick = f("expert_pick_m");
             let d = |k: usize| ((0..3).map(|j| (kp.data[k * 3 + j] as f64 - pick[j]).powi(2)).sum::<f64>()).sqrt();
             let best = (0..20).min_by(|&x, &y| d(x).total_cmp(&d(y))).unwrap();
             assert_eq!(act["pick_index"].as_u64(), Some(best as u64), "step {i}");
             assert!((act["pick_keypoint_distance_m"].as_f64().unwrap() - d(best)).abs() < 1e-6);
             assert_eq!(act["pick_flagged"], d(best) > cfg.pick_label_max_m);
+            assert_eq!(f("pick_m"), (0..3).map(|j| kp.data[best * 3 + j] as f64).collect::<Vec<_>>());
+            // θ executed is its bin's centre, within half a bin of the expert's.
             let theta = act["theta_rad"].as_f64().unwrap();
-            assert!(theta.abs() <= std::f64::consts::FRAC_PI_2 + 1e-12);
-            assert_eq!(act["rotation_bin"].as_u64(), Some(rotation_bin(theta, cfg.rotation_bins) as u64));
-            let uv = act["place_pixel_uv"].as_array().expect("the place point is in view");
-            let (u, v) = (uv[0].as_f64().unwrap(), uv[1].as_f64().unwrap());
-            assert!((0.0..640.0).contains(&u) && (0.0..480.0).contains(&v), "place pixel {u}, {v}");
+            let bin = act["rotation_bin"].as_u64().unwrap() as u32;
+            assert_eq!(theta, cfg.action_space.theta_of_bin(bin));
+            let half_bin = std::f64::consts::PI / (cfg.action_space.rotation_bins - 1) as f64 / 2.0;
+            assert!((theta - act["expert_theta_rad"].as_f64().unwrap()).abs() <= half_bin + 1e-9);
+            // The place is its cell's centre, on the place plane, half a cell from the expert's.
+            let cell = act["place_cell"].as_array().unwrap();
+            let c = hitch_policy::Cell { row: cell[0].as_u64().unwrap() as u32, col: cell[1].as_u64().unwrap() as u32 };
+            assert_eq!(f("place_pixel_uv"), cfg.action_space.pixel_of_cell(c).to_vec());
+            let (uv, euv) = (f("place_pixel_uv"), f("expert_place_pixel_uv"));
+            assert!((uv[0] - euv[0]).abs() <= cfg.action_space.cell_px / 2.0 + 1e-9 && (uv[1] - euv[1]).abs() <= cfg.action_space.cell_px / 2.0 + 1e-9);
+            assert!((f("place_m")[2] - cfg.action_space.place_height_m).abs() < 1e-9);
             assert_eq!(act["held"], true, "step {i}: the grasp held");
         }
         let final_checker = &steps.last().unwrap()["checker"];

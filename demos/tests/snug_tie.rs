@@ -13,7 +13,7 @@ fn snug_config() -> DemoConfig {
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
     let cfg = Config::load(&root.join("configs/sim_snug.toml")).expect("configs/sim_snug.toml");
     let sim = SimConfig { mujoco_plugin_dir: root.join(".native/mujoco_plugin"), ..cfg.sim.clone() };
-    DemoConfig::new(sim, cfg.perception.clone())
+    DemoConfig::new(sim, cfg.perception.clone(), &cfg.policy)
 }
 
 /// Seed 12 from the crossed stratum: the straighten pulls its curl out, the route goes round and

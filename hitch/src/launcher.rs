@@ -32,6 +32,80 @@ pub struct UpOptions {
     pub bin_dir: PathBuf,
     /// Stop the set when this process exits with status 0 by itself.
     pub until_exit: Option<String>,
+    /// Override the config's action source (which of `[inference]` and `[expert]` is enabled).
+    pub action_source: Option<ActionSource>,
+}
+
+/// Who chooses the actions: the learned policy (`hitch-inference`) or the scripted expert.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ActionSource {
+    Model,
+    Expert,
+}
+
+/// The config the set runs with: the file's, with the action source overridden when asked,
+/// written to `<run_dir>/config.toml` (the run directory records what ran) and validated.
+pub fn effective_config(path: &Path, source: Option<ActionSource>, run_dir: &Path) -> anyhow::Result<(Config, PathBuf)> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let text = match source {
+        None => text,
+        Some(src) => {
+            let mut v: toml::Table = toml::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+            for (section, on) in [("inference", src == ActionSource::Model), ("expert", src == ActionSource::Expert)] {
+                let t = v.entry(section).or_insert_with(|| toml::Value::Table(toml::Table::new()));
+                if let Some(t) = t.as_table_mut() {
+                    t.insert("enabled".into(), toml::Value::Boolean(on));
+                }
+            }
+            format!("# {} with the action source set to {src:?} by `hitch up --action-source`.\n{}", path.display(), toml::to_string(&v)?)
+        }
+    };
+    let out = run_dir.join("config.toml");
+    std::fs::write(&out, &text).with_context(|| format!("writing {}", out.display()))?;
+    let cfg = Config::parse(&text, path)?;
+    Ok((cfg, std::fs::canonicalize(&out)?))
+}
+
+/// The hitch as the simulated cell's ground truth shows it when the action source is done
+/// (`<run_dir>/verdict.json`): the checker's diagram on the rope's centreline.
+#[derive(Debug, Clone, Serialize)]
+pub struct Verdict {
+    pub formed: bool,
+    pub valid: bool,
+    pub winding_turns: Option<f64>,
+    pub tail_m: Option<f64>,
+    pub crossings: Option<usize>,
+    pub sim_time_s: f64,
+}
+
+/// Reads the newest ground truth (waiting up to `timeout` for one) and checks the hitch.
+fn verdict(bus: &Bus, timeout: Duration) -> anyhow::Result<Option<Verdict>> {
+    let sub = bus.subscriber::<shared_types::SimGroundTruthV1>(services::SIM_GROUND_TRUTH)?;
+    let t0 = Instant::now();
+    let mut gt: Box<shared_types::SimGroundTruthV1> = Box::new(unsafe { std::mem::zeroed() });
+    let mut got = false;
+    while t0.elapsed() < timeout {
+        sub.wait(Duration::from_millis(50))?;
+        while let Some(g) = sub.receive()? {
+            *gt = *g;
+            got = true;
+        }
+        if got {
+            break;
+        }
+    }
+    if !got {
+        return Ok(None);
+    }
+    let d = hitch_demos::expert::RopeView::from_ground_truth(&gt).and_then(|v| hitch_demos::expert::diagram(&v));
+    Ok(Some(Verdict {
+        formed: d.as_ref().is_some_and(|d| d.valid && d.half_hitch),
+        valid: d.as_ref().is_some_and(|d| d.valid),
+        winding_turns: d.as_ref().map(|d| d.winding_turns),
+        tail_m: d.as_ref().and_then(|d| d.tail_m),
+        crossings: d.as_ref().map(|d| d.crossings.len()),
+        sim_time_s: gt.t_sim_s,
+    }))
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
@@ -236,15 +310,15 @@ fn send_signal(pid: u32, sig: libc::c_int) {
 
 /// Runs the process set until SIGTERM/SIGINT or `opts.duration`.
 pub fn up(opts: &UpOptions) -> anyhow::Result<UpOutcome> {
-    let config = Config::load(&opts.config_path)?;
-    let config_abs = std::fs::canonicalize(&opts.config_path)?;
+    let file_config = Config::load(&opts.config_path)?;
     let run_dir = match &opts.run_dir {
         Some(d) => {
             std::fs::create_dir_all(d)?;
             d.clone()
         }
-        None => new_run_dir(&config.run.dir)?,
+        None => new_run_dir(&file_config.run.dir)?,
     };
+    let (config, config_abs) = effective_config(&opts.config_path, opts.action_source, &run_dir)?;
     std::fs::create_dir_all(run_dir.join("logs"))?;
     let bus = Bus::open(&config.bus, &format!("hitch-launcher-{}", std::process::id()), ProcessId::Launcher)?;
     let heartbeats = bus.subscriber::<HeartbeatV1>(services::HEARTBEAT)?;
@@ -288,6 +362,17 @@ pub fn up(opts: &UpOptions) -> anyhow::Result<UpOutcome> {
             break;
         }
         if finished {
+            // The action source is done: judge the hitch on the cell's ground truth (when there
+            // is a simulated cell) before the set stops.
+            if config.sim.enabled {
+                match verdict(&bus, Duration::from_secs(2)) {
+                    Ok(Some(v)) => {
+                        std::fs::write(run_dir.join("verdict.json"), serde_json::to_string_pretty(&v)?)?;
+                    }
+                    Ok(None) => eprintln!("hitch up: no ground truth from the simulated cell: no verdict"),
+                    Err(e) => eprintln!("hitch up: verdict: {e:#}"),
+                }
+            }
             request_shutdown();
             break;
         }

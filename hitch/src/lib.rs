@@ -1,6 +1,7 @@
 //! The `hitch` command: the entry point to the process set and its tools.
 
 pub mod launcher;
+pub mod policy_cli;
 
 use anyhow::{bail, Context as _};
 use hitch_bus::{shutdown_requested, Bus};

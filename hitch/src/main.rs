@@ -13,6 +13,18 @@ struct Cli {
     command: Cmd,
 }
 
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum SourceArg {
+    Model,
+    Expert,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum EvalPolicy {
+    Model,
+    Expert,
+}
+
 #[derive(Debug, Subcommand)]
 enum Cmd {
     /// Start the process set (capture, perception, inference, servo) and supervise it.
@@ -31,10 +43,14 @@ enum Cmd {
         /// No status lines and no latency summary.
         #[arg(long)]
         quiet: bool,
-        /// Stop the set once this process has exited by itself with status 0 (e.g. `expert`
-        /// when the tie is finished).
+        /// Stop the set once this process has exited by itself with status 0 (e.g. `inference`
+        /// or `expert` when the tie is finished).
         #[arg(long)]
         until_exit: Option<String>,
+        /// Who chooses the actions, whatever the config says: `model` (hitch-inference) or
+        /// `expert` (the scripted expert of the simulated cell).
+        #[arg(long, value_enum)]
+        action_source: Option<SourceArg>,
     },
     /// Health of a running process set (from its heartbeats).
     Status {
@@ -135,9 +151,43 @@ enum Cmd {
         /// Skip the pull test ("holds" is then not reported).
         #[arg(long)]
         no_pull: bool,
-        /// N_r, the number of rotation bins over [−90°, 90°].
-        #[arg(long, default_value_t = 9)]
-        rotation_bins: u32,
+    },
+    /// Closed-loop evaluation in the lock-step simulated cell: trial i from seed SEED + i, the
+    /// actions from the learned policy (ONNX) or the expert; the checker and the pull test judge
+    /// each trial. Writes DIR/report.json, DIR/report.md and each trial's episode directory.
+    Eval {
+        #[arg(long)]
+        trials: u32,
+        #[arg(long, default_value_t = 10_001)]
+        seed: u64,
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value = "configs/sim.toml")]
+        config: PathBuf,
+        /// The ONNX policy (default: the config's inference.model_path).
+        #[arg(long)]
+        model: Option<PathBuf>,
+        #[arg(long, value_enum, default_value_t = EvalPolicy::Model)]
+        policy: EvalPolicy,
+        /// Trials run in parallel (default: one per CPU).
+        #[arg(long)]
+        workers: Option<usize>,
+        /// Skip the pull test ("holds" is then not judged).
+        #[arg(long)]
+        no_pull: bool,
+    },
+    /// Run the inference process's policy code on one recorded observation (a `step_NNN.npz` of
+    /// `hitch demos` / `hitch eval`) and print one JSON line: the arg-maxes, the pick
+    /// probabilities, θ, the place pixel and point, the done probability. Camera intrinsics from
+    /// the `episode.json` beside the step, else the simulated wrist camera's when the config has a
+    /// `[sim]`; the table from the config.
+    Policy {
+        #[arg(long)]
+        observation: PathBuf,
+        #[arg(long)]
+        model: Option<PathBuf>,
+        #[arg(long, default_value = "configs/sim.toml")]
+        config: PathBuf,
     },
     /// Drive the arm directly (no process set).
     Servo {
@@ -224,7 +274,7 @@ fn main() -> ExitCode {
 
 fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     match cli.command {
-        Cmd::Up { config, check_config, duration_s, run_dir, quiet, until_exit } => {
+        Cmd::Up { config, check_config, duration_s, run_dir, quiet, until_exit, action_source } => {
             if check_config {
                 return Ok(match Config::load(&config) {
                     Ok(_) => {
@@ -248,12 +298,22 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 verbose: !quiet,
                 bin_dir,
                 until_exit,
+                action_source: action_source.map(|s| match s {
+                    SourceArg::Model => hitch::launcher::ActionSource::Model,
+                    SourceArg::Expert => hitch::launcher::ActionSource::Expert,
+                }),
             };
             let outcome = hitch::launcher::up(&opts)?;
             if !quiet {
-                // What the action source reported (the expert writes it when the tie is over).
+                // What the action source reported (the expert and the policy write it when the
+                // episode is over), and the ground truth's verdict.
                 if let Ok(text) = std::fs::read_to_string(outcome.run_dir.join("outcome.json")) {
-                    println!("\noutcome ({}):\n{text}", outcome.run_dir.join("outcome.json").display());
+                    let v: serde_json::Value = serde_json::from_str(&text).unwrap_or_default();
+                    let brief = serde_json::json!({ "source": v.get("source"), "actions": v["actions"], "done": v.get("done"), "formed": v.get("formed"), "stop": v["stop"] });
+                    println!("\noutcome ({}): {brief}", outcome.run_dir.join("outcome.json").display());
+                }
+                if let Ok(text) = std::fs::read_to_string(outcome.run_dir.join("verdict.json")) {
+                    println!("verdict on the cell's ground truth ({}):\n{text}", outcome.run_dir.join("verdict.json").display());
                 }
                 println!("\nlatency summary ({}):", outcome.run_dir.display());
                 match hitch::latency_report(&outcome.run_dir) {
@@ -261,11 +321,10 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                     Err(e) => println!("  {e:#}"),
                 }
             }
-            // An action source that reported a tie that did not form makes the run a failure (3).
-            let tied = std::fs::read_to_string(outcome.run_dir.join("outcome.json"))
-                .ok()
-                .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
-                .map(|v| v["formed"] == serde_json::Value::Bool(true));
+            // A finished episode whose tie did not form makes the run a failure (3): the ground
+            // truth's verdict, else what the action source reported.
+            let read = |f: &str| std::fs::read_to_string(outcome.run_dir.join(f)).ok().and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok());
+            let tied = read("verdict.json").or_else(|| read("outcome.json")).map(|v| v["formed"] == serde_json::Value::Bool(true));
             Ok(match (outcome.clean, tied) {
                 (false, _) => ExitCode::from(1),
                 (true, Some(false)) => ExitCode::from(3),
@@ -346,12 +405,10 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             r?;
             Ok(ExitCode::SUCCESS)
         }
-        Cmd::Demos { episodes, seed, out, config, workers, no_pull, rotation_bins } => {
+        Cmd::Demos { episodes, seed, out, config, workers, no_pull } => {
             let cfg = Config::load(&config)?;
-            anyhow::ensure!((1..=64).contains(&rotation_bins), "--rotation-bins must be 1..=64, not {rotation_bins}");
-            let mut d = hitch_demos::episode::DemoConfig::new(cfg.sim.clone(), cfg.perception.clone());
+            let mut d = hitch_demos::episode::DemoConfig::new(cfg.sim.clone(), cfg.perception.clone(), &cfg.policy);
             d.pull_test = !no_pull;
-            d.rotation_bins = rotation_bins;
             let workers = workers.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
             let t0 = std::time::Instant::now();
             let progress = |done: u32, n: u32, formed: u32| {
@@ -367,6 +424,54 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             let m = hitch_demos::episode::generate(&d, episodes, seed, &out, workers, &progress)?;
             println!("{}", hitch_demos::report::summary(&m));
             Ok(if m.errors.is_empty() { ExitCode::SUCCESS } else { ExitCode::from(1) })
+        }
+        Cmd::Eval { trials, seed, out, config, model, policy, workers, no_pull } => {
+            let cfg = Config::load(&config)?;
+            let mut d = hitch_demos::episode::DemoConfig::new(cfg.sim.clone(), cfg.perception.clone(), &cfg.policy);
+            d.pull_test = !no_pull;
+            d.max_actions = cfg.inference.max_actions;
+            let workers = workers.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
+            let space = hitch_policy::ActionSpace::from_config(&cfg.policy);
+            let model_path = model.unwrap_or_else(|| cfg.inference.model_path.clone());
+            let library = cfg.inference.onnxruntime_library.clone();
+            if policy == EvalPolicy::Model {
+                // Refuse a bad model before any trial starts.
+                hitch_policy::PolicyModel::load(&model_path, &library, &space).with_context(|| format!("loading {}", model_path.display()))?;
+            }
+            let source = |s: u64| -> Result<Box<dyn hitch_demos::episode::ActionSource>, String> {
+                Ok(match policy {
+                    EvalPolicy::Model => Box::new(hitch_demos::episode::ModelSource::new(hitch_policy::PolicyModel::load(&model_path, &library, &space).map_err(|e| e.to_string())?)),
+                    EvalPolicy::Expert => Box::new(hitch_demos::episode::ExpertSource(hitch_demos::expert::Expert::new(d.expert, s))),
+                })
+            };
+            let t0 = std::time::Instant::now();
+            let progress = |done: u32, n: u32, formed: u32| {
+                let el = t0.elapsed().as_secs_f64();
+                let eta = if done > 0 { el / done as f64 * (n - done) as f64 } else { 0.0 };
+                eprint!("\r{done}/{n} trials, {formed} formed, {el:.0} s elapsed, ~{eta:.0} s left ");
+                if done == n {
+                    eprintln!();
+                }
+            };
+            let m = hitch_demos::episode::generate_with(&d, trials, seed, &out, workers, &source, &progress)?;
+            let name = if policy == EvalPolicy::Model { "model" } else { "expert" };
+            let r = hitch_demos::eval::report(&m, name, (policy == EvalPolicy::Model).then(|| model_path.display().to_string()), config.display().to_string(), t0.elapsed().as_secs_f64());
+            std::fs::write(out.join("report.json"), serde_json::to_string_pretty(&r)?)?;
+            let md = hitch_demos::eval::markdown(&r);
+            std::fs::write(out.join("report.md"), &md)?;
+            println!("{md}");
+            Ok(if m.errors.is_empty() { ExitCode::SUCCESS } else { ExitCode::from(1) })
+        }
+        Cmd::Policy { observation, model, config } => {
+            let cfg = Config::load(&config)?;
+            let space = hitch_policy::ActionSpace::from_config(&cfg.policy);
+            let model_path = model.unwrap_or_else(|| cfg.inference.model_path.clone());
+            let mut m = hitch_policy::PolicyModel::load(&model_path, &cfg.inference.onnxruntime_library, &space)?;
+            let obs = hitch::policy_cli::StepObservation::read(&observation, &cfg)?;
+            let mut out = hitch_policy::Inference::new(&space);
+            let decision = m.decide(&obs.observation(cfg.perception.table_z_m), &mut out)?;
+            println!("{}", serde_json::to_string(&hitch::policy_cli::answer(&space, &out, &decision))?);
+            Ok(ExitCode::SUCCESS)
         }
         Cmd::Check { centreline, pole, diameter } => {
             let arr = hitch_npy::read::<f32>(&centreline)?;

@@ -41,6 +41,10 @@ pub struct Config {
     pub perception: PerceptionConfig,
     #[serde(default)]
     pub inference: InferenceConfig,
+    /// The learned policy's action space: what the model outputs, what the inference process
+    /// executes, and what the expert's demonstrations are quantized to.
+    #[serde(default)]
+    pub policy: PolicyConfig,
     #[serde(default)]
     pub servo: ServoConfig,
     /// The scripted expert as the action source (simulated cell only: it reads ground truth).
@@ -288,6 +292,68 @@ impl Default for PerceptionConfig {
     }
 }
 
+/// The policy's action space (the RoboHitch action (i, θ, p)): pick one of the keypoints, rotate
+/// by the centre of one of `rotation_bins` bins over [−90°, 90°] (centres −90° + b·180°/(N_r − 1),
+/// so ±90° are representable), place at the centre of one cell of a pixel grid that extends
+/// beyond the image (cell (i, j) is pixel (u0 + (j + ½)·s, v0 + (i + ½)·s)), put down where the
+/// camera ray through that pixel meets the plane `place_height_m` above the table.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct PolicyConfig {
+    /// N_r.
+    #[serde(default = "default_rotation_bins")]
+    pub rotation_bins: u32,
+    /// s: pixels per place cell.
+    #[serde(default = "default_place_cell_px")]
+    pub place_cell_px: f64,
+    /// (u0, v0): the grid's top-left corner, pixels (negative: the grid starts outside the image).
+    #[serde(default = "default_place_origin_px")]
+    pub place_origin_px: [f64; 2],
+    /// (W, H): place cells across and down.
+    #[serde(default = "default_place_cells")]
+    pub place_cells: [u32; 2],
+    /// Height of a placed rope point's centre above the table plane (`perception.table_z_m`):
+    /// the rope's radius, m.
+    #[serde(default = "default_place_height_m")]
+    pub place_height_m: f64,
+    /// The jaws close this far below the picked keypoint: a keypoint is the centroid of the
+    /// rope's visible upper surface, about 0.8 radius above its axis, m.
+    #[serde(default = "default_pick_depth_m")]
+    pub pick_depth_m: f64,
+}
+
+fn default_rotation_bins() -> u32 {
+    13
+}
+fn default_place_cell_px() -> f64 {
+    4.0
+}
+fn default_place_origin_px() -> [f64; 2] {
+    [-64.0, -64.0]
+}
+fn default_place_cells() -> [u32; 2] {
+    [192, 152]
+}
+fn default_place_height_m() -> f64 {
+    0.005
+}
+fn default_pick_depth_m() -> f64 {
+    0.004
+}
+
+impl Default for PolicyConfig {
+    fn default() -> Self {
+        PolicyConfig {
+            rotation_bins: default_rotation_bins(),
+            place_cell_px: default_place_cell_px(),
+            place_origin_px: default_place_origin_px(),
+            place_cells: default_place_cells(),
+            place_height_m: default_place_height_m(),
+            pick_depth_m: default_pick_depth_m(),
+        }
+    }
+}
+
 #[derive(Debug, Clone, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct InferenceConfig {
@@ -302,19 +368,39 @@ pub struct InferenceConfig {
     /// Keypoint sets older than this (since capture) are answered as invalid observations.
     #[serde(default = "default_obs_age_ms")]
     pub max_observation_age_ms: u64,
+    /// Algorithm 1's step budget: the episode ends after this many actions without the done
+    /// classifier firing.
+    #[serde(default = "default_inference_max_actions")]
+    pub max_actions: u32,
+    /// After the servo reports the arm settled, the rope is given this long before the
+    /// observation is taken (the expert's `settle_ms`).
+    #[serde(default = "default_inference_settle_ms")]
+    pub settle_ms: u64,
+    /// An action with no outcome from the servo within this long ends the episode.
+    #[serde(default = "default_inference_action_timeout_ms")]
+    pub action_timeout_ms: u64,
     #[serde(default)]
     pub rt: RtConfig,
     pub restart: Option<RestartPolicy>,
 }
 
 fn default_model_path() -> PathBuf {
-    PathBuf::from("models/robohitch_policy.onnx")
+    PathBuf::from("models/robohitch.onnx")
 }
 fn default_ort_path() -> PathBuf {
     PathBuf::from(".native/lib/libonnxruntime.so")
 }
 fn default_obs_age_ms() -> u64 {
     2000
+}
+fn default_inference_max_actions() -> u32 {
+    15
+}
+fn default_inference_settle_ms() -> u64 {
+    500
+}
+fn default_inference_action_timeout_ms() -> u64 {
+    120_000
 }
 
 impl Default for InferenceConfig {
@@ -324,6 +410,9 @@ impl Default for InferenceConfig {
             model_path: default_model_path(),
             onnxruntime_library: default_ort_path(),
             max_observation_age_ms: default_obs_age_ms(),
+            max_actions: default_inference_max_actions(),
+            settle_ms: default_inference_settle_ms(),
+            action_timeout_ms: default_inference_action_timeout_ms(),
             rt: RtConfig::default(),
             restart: None,
         }
@@ -743,6 +832,26 @@ impl Config {
             check_restart("inference.restart", r)?;
         }
         in_range("inference.max_observation_age_ms", i.max_observation_age_ms, 1, 60_000)?;
+        in_range("inference.max_actions", i.max_actions as u64, 1, 100)?;
+        in_range("inference.settle_ms", i.settle_ms, 0, 10_000)?;
+        in_range("inference.action_timeout_ms", i.action_timeout_ms, 1_000, 600_000)?;
+
+        let pol = &self.policy;
+        in_range("policy.rotation_bins", pol.rotation_bins as u64, 3, 181)?;
+        if !(pol.place_cell_px.is_finite() && (1.0..=64.0).contains(&pol.place_cell_px)) {
+            return err("policy.place_cell_px", format!("{} is outside 1..=64", pol.place_cell_px));
+        }
+        if !pol.place_origin_px.iter().all(|v| v.is_finite()) {
+            return err("policy.place_origin_px", "must be finite".into());
+        }
+        in_range("policy.place_cells", pol.place_cells[0].min(pol.place_cells[1]) as u64, 1, 4096)?;
+        in_range("policy.place_cells", pol.place_cells[0].max(pol.place_cells[1]) as u64, 1, 4096)?;
+        if !(pol.place_height_m.is_finite() && (0.0..=0.05).contains(&pol.place_height_m)) {
+            return err("policy.place_height_m", format!("{} is outside 0..=0.05", pol.place_height_m));
+        }
+        if !(pol.pick_depth_m.is_finite() && (0.0..=0.02).contains(&pol.pick_depth_m)) {
+            return err("policy.pick_depth_m", format!("{} is outside 0..=0.02", pol.pick_depth_m));
+        }
 
         let s = &self.servo;
         check_rt("servo.rt", &s.rt)?;
@@ -808,6 +917,12 @@ impl Config {
             }
         };
         pos("sim.rope_diameter_m", sim.rope_diameter_m, 0.004, 0.03)?;
+        if sim.enabled && (self.policy.place_height_m - sim.rope_diameter_m / 2.0).abs() > 1e-6 {
+            return err(
+                "policy.place_height_m",
+                format!("{} must be the simulated rope's radius ({} m): the policy puts rope down where the expert does", self.policy.place_height_m, sim.rope_diameter_m / 2.0),
+            );
+        }
         pos("sim.rope_length_m", sim.rope_length_m, 0.2, 3.0)?;
         in_range("sim.rope_segments", sim.rope_segments as u64, 10, 200)?;
         pos("sim.realtime_factor", sim.realtime_factor, 0.05, 1.0)?;

@@ -7,8 +7,10 @@
 //! 2. let the rope settle `expert.settle_ms`, then take the first keypoint set and ground truth
 //!    captured after that;
 //! 3. check the last phase took (retry or give up), plan the next action from ground truth,
-//!    label it in the observation (pick = nearest keypoint, place = pixel) and publish one
-//!    `ActionV1` (seq after the servo's last handled, time of validity = the keypoint set's);
+//!    quantize it to the policy's action space in that observation (`hitch_policy`: pick the
+//!    nearest keypoint, θ its bin's centre, place its cell's centre on the table — exactly as
+//!    the demonstration recorder does) and publish one `ActionV1` (seq after the servo's last
+//!    handled, time of validity = the keypoint set's);
 //! 4. wait for the servo's outcome for that seq; done → 1, rejected/failed/timeout → stop.
 //!
 //! When the expert is done (or gives up) it checks the hitch on ground truth, writes
@@ -31,6 +33,8 @@ pub struct ActionRecord {
     pub pick_index: Option<u32>,
     pub pick_keypoint_distance_m: Option<f64>,
     pub theta_deg: f64,
+    /// Why the action ran as the expert planned it, not in the policy's action space.
+    pub unquantized: Option<String>,
     pub outcome: String,
     pub duration_s: f64,
 }
@@ -58,18 +62,6 @@ enum State {
     Executing { seq: u64, t_ns: u64 },
 }
 
-fn nearest(kp: &KeypointSetV1, p: [f64; 3]) -> Option<(u32, f64)> {
-    if kp.status_code() != KeypointStatus::Valid {
-        return None;
-    }
-    (0..(kp.count as usize).min(shared_types::KEYPOINT_CAPACITY))
-        .map(|i| {
-            let q = kp.positions_base_m[i];
-            (i as u32, ((q[0] as f64 - p[0]).powi(2) + (q[1] as f64 - p[1]).powi(2) + (q[2] as f64 - p[2]).powi(2)).sqrt())
-        })
-        .min_by(|a, b| a.1.total_cmp(&b.1))
-}
-
 /// Pixel of a base-frame point in the keypoint set's camera.
 fn pixel(kp: &KeypointSetV1, p: [f64; 3]) -> Option<[f64; 2]> {
     use hitch_perception::segment::{project, to_camera};
@@ -80,6 +72,8 @@ pub fn run(ctx: &mut Context) -> anyhow::Result<()> {
     let cfg = ctx.config.expert.clone();
     // The tie follows the cell's rope–rope contact (`ExpertParams::for_sim`).
     let params = ExpertParams::for_sim(&ctx.config.sim);
+    let space = hitch_policy::ActionSpace::from_config(&ctx.config.policy);
+    let table_z_m = ctx.config.perception.table_z_m;
     let keypoints = ctx.bus.subscriber::<KeypointSetV1>(services::KEYPOINTS)?;
     let truth = ctx.bus.subscriber::<SimGroundTruthV1>(services::SIM_GROUND_TRUTH)?;
     let status = ctx.bus.subscriber::<ExecutionStatusV1>(services::EXEC_STATUS)?;
@@ -168,19 +162,26 @@ pub fn run(ctx: &mut Context) -> anyhow::Result<()> {
                         break true;
                     }
                 };
-                let near = nearest(&kp, a.pick_m);
-                let uv = pixel(&kp, a.place_m);
+                let n = if kp.status_code() == KeypointStatus::Valid { (kp.count as usize).min(shared_types::KEYPOINT_CAPACITY) } else { 0 };
+                let near = hitch_policy::action_space::nearest(&kp.positions_base_m[..n], a.pick_m);
+                let cam = hitch_policy::Camera { intrinsics: &kp.intrinsics, base_from_camera: &kp.base_from_camera, table_z_m };
+                let q = space.quantize(&cam, &kp.positions_base_m[..n], &kp.grasp_yaw_rad[..n], a.pick_m, a.theta_rad, a.place_m);
+                // What the arm runs: the policy's action for it, or (unquantizable) the expert's.
+                let (pick_m, grasp_yaw_rad, theta_rad, place_m, uv) = match &q {
+                    Ok(q) => (q.pick_m, q.grasp_yaw_rad, q.theta_rad, q.place_m, Some(q.place_uv)),
+                    Err(_) => (a.pick_m, a.grasp_yaw_rad, a.theta_rad, a.place_m, pixel(&kp, a.place_m)),
+                };
                 let published = actions.publish(|m| {
                     m.header.t_capture_ns = kp.header.t_capture_ns;
                     m.frame_seq = kp.frame_seq;
                     m.keypoints_seq = kp.header.seq;
                     m.status = ActionStatus::Valid as u32;
-                    m.pick_index = near.map_or(u32::MAX, |n| n.0);
-                    m.pick_position_base_m = a.pick_m.map(|v| v as f32);
-                    m.grasp_yaw_rad = a.grasp_yaw_rad as f32;
-                    m.rotation_theta_rad = a.theta_rad as f32;
+                    m.pick_index = near.map_or(u32::MAX, |n| n.0 as u32);
+                    m.pick_position_base_m = pick_m.map(|v| v as f32);
+                    m.grasp_yaw_rad = grasp_yaw_rad as f32;
+                    m.rotation_theta_rad = theta_rad as f32;
                     m.place_pixel_uv = uv.map_or([f32::NAN; 2], |p| [p[0] as f32, p[1] as f32]);
-                    m.place_position_base_m = a.place_m.map(|v| v as f32);
+                    m.place_position_base_m = place_m.map(|v| v as f32);
                     m.pick_confidence = 1.0;
                     m.place_confidence = 1.0;
                     m.detail.set(a.phase.name());
@@ -198,9 +199,10 @@ pub fn run(ctx: &mut Context) -> anyhow::Result<()> {
                     seq: published_seq,
                     phase: a.phase.name(),
                     keypoints_seq: kp.header.seq,
-                    pick_index: near.map(|n| n.0),
+                    pick_index: near.map(|n| n.0 as u32),
                     pick_keypoint_distance_m: near.map(|n| n.1),
-                    theta_deg: a.theta_rad.to_degrees(),
+                    theta_deg: theta_rad.to_degrees(),
+                    unquantized: q.err().map(|e| e.to_string()),
                     outcome: "in progress".into(),
                     duration_s: 0.0,
                 });

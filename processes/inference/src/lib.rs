@@ -1,157 +1,452 @@
-//! Inference process: keypoint set (+ image) → action (`robohitch/policy/action`).
+//! Inference process (`hitch-inference`): the learned policy as the action source, speaking
+//! Algorithm 1's protocol with the servo (the protocol the expert process speaks):
 //!
-//! Every keypoint set is answered with exactly one `ActionV1` carrying the observation's frame
-//! seq, keypoint seq and capture time. Only `status = Valid` actions are executable; until a
-//! trained model ships, the answer is `NoModel` (no fake actions). Stages: `input_age`, `total`,
-//! `output_age`.
+//! 1. wait until the servo reports the arm settled at the observation pose
+//!    (`ExecutionStatusV1::settled`, `t_settled_ns`); a fresh process takes whatever the servo
+//!    last handled and continues its seq after it (exactly-once across restarts);
+//! 2. give the rope `inference.settle_ms`, then take the first valid keypoint set captured after
+//!    that whose RGB frame (matched by frame seq) is still held from shared memory — a frame no
+//!    longer there is skipped with a status, never guessed;
+//! 3. run the ONNX policy (`hitch_policy`) on the frame's RGB, the 20 keypoints and their pixels;
+//!    done → stop; else publish one `ActionV1`: pick = the keypoint (the jaws `pick_depth_m` below
+//!    it) with its SVD grasp yaw, θ = the rotation bin's centre, place = where the camera ray
+//!    through the place cell's centre meets the plane `place_height_m` above the table;
+//! 4. wait for the servo's outcome for that seq; done → 1; rejected/failed → a fresh observation
+//!    (three in a row end the episode); no outcome in `action_timeout_ms` → stop.
+//!
+//! Each decision goes to `<run_dir>/inference/decisions.jsonl` and `step_NNN.png` (written by a
+//! helper thread, off the loop); at the end `<run_dir>/outcome.json`. A model that is missing
+//! (health `no model`) or unusable (health `fault`, naming the problem: corrupt, wrong inputs,
+//! outputs or action space) never yields an action; NaN outputs are a fault for that decision.
+//! Stages: `input_age` (keypoints at decision), `infer`, `total` (observation → action published).
 
 use hitch_bus::shutdown_requested;
+use hitch_policy::model::{Decision, Inference, ModelError, Observation, PolicyModel, N_KEYPOINTS};
+use hitch_policy::{ActionSpace, Camera};
 use hitch_runtime::Context;
 use rt_config::clock::monotonic_ns;
-use shared_types::{services, ActionStatus, ActionV1, HealthState, KeypointSetV1};
-use std::path::Path;
+use serde::Serialize;
+use shared_types::{services, ActionStatus, ActionV1, ExecOutcome, ExecutionStatusV1, HealthState, KeypointSetV1, KeypointStatus, RgbdFrameV1};
+use std::path::{Path, PathBuf};
 use std::time::Duration;
 
-/// What the process can do with its configured model.
-#[derive(Debug, Clone, PartialEq, Eq)]
+/// The policy as far as this process could load it.
 pub enum PolicyState {
-    /// No model file: every answer is `NoModel`.
+    Ready(Box<PolicyModel>),
+    /// No model file.
     NoModel(String),
-    /// A model file exists but cannot be run by this build.
+    /// A model that cannot be used (the error names why).
     Unusable(String),
 }
 
 impl PolicyState {
-    pub fn detect(model_path: &Path) -> PolicyState {
-        if !model_path.is_file() {
-            PolicyState::NoModel(format!("no model at {}", model_path.display()))
-        } else {
-            PolicyState::Unusable("policy runtime (ONNX) is not integrated yet".to_string())
+    pub fn load(model_path: &Path, library: &Path, space: &ActionSpace) -> PolicyState {
+        match PolicyModel::load(model_path, library, space) {
+            Ok(m) => PolicyState::Ready(Box::new(m)),
+            Err(e @ ModelError::Missing(_)) => PolicyState::NoModel(e.to_string()),
+            Err(e) => PolicyState::Unusable(e.to_string()),
         }
     }
 
-    fn status(&self) -> ActionStatus {
+    pub fn health(&self) -> (HealthState, String) {
         match self {
-            PolicyState::NoModel(_) => ActionStatus::NoModel,
-            PolicyState::Unusable(_) => ActionStatus::ModelError,
-        }
-    }
-
-    fn health(&self) -> HealthState {
-        match self {
-            PolicyState::NoModel(_) => HealthState::NoModel,
-            PolicyState::Unusable(_) => HealthState::Fault,
-        }
-    }
-
-    fn detail(&self) -> &str {
-        match self {
-            PolicyState::NoModel(s) | PolicyState::Unusable(s) => s,
+            PolicyState::Ready(m) => (HealthState::Ok, format!("policy {} loaded", m.variant)),
+            PolicyState::NoModel(s) => (HealthState::NoModel, s.clone()),
+            PolicyState::Unusable(s) => (HealthState::Fault, s.clone()),
         }
     }
 }
 
-/// Fills the answer to one keypoint set (allocation-free).
-pub fn answer(kp: &KeypointSetV1, policy: &PolicyState, now_ns: u64, max_age_ns: u64, out: &mut ActionV1) {
-    out.header.t_capture_ns = kp.header.t_capture_ns;
-    out.frame_seq = kp.frame_seq;
-    out.keypoints_seq = kp.header.seq;
-    let age = now_ns.saturating_sub(kp.header.t_capture_ns);
-    if age > max_age_ns {
-        out.status = ActionStatus::InvalidObservation as u32;
-        out.detail.set("observation older than max_observation_age_ms");
-        return;
+/// One decision as logged.
+#[derive(Debug, Clone, Serialize)]
+pub struct DecisionLog {
+    pub step: u32,
+    pub action_seq: Option<u64>,
+    pub frame_seq: u64,
+    pub keypoints_seq: u64,
+    pub done: bool,
+    pub done_prob: f32,
+    pub pick_index: Option<u32>,
+    pub pick_probs: Vec<f32>,
+    pub rotation_bin: Option<u32>,
+    pub theta_deg: Option<f64>,
+    pub place_uv: Option<[f64; 2]>,
+    pub place_m: Option<[f64; 3]>,
+    pub pick_m: Option<[f64; 3]>,
+    pub place_prob: Option<f32>,
+    pub input_age_ms: f64,
+    pub infer_ms: f64,
+    pub outcome: Option<String>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct Outcome {
+    pub source: &'static str,
+    pub model: String,
+    /// The done classifier fired.
+    pub done: bool,
+    pub actions: u32,
+    pub stop: Option<String>,
+    pub elapsed_s: f64,
+    pub decisions: Vec<DecisionLog>,
+}
+
+/// A step's overlay, handed to the writer thread in a buffer that comes back for reuse.
+struct StepImage {
+    step: u32,
+    rgb: Vec<u8>,
+    place_logits: Vec<f32>,
+    uv: [[f32; 2]; N_KEYPOINTS],
+    pick_probs: [f32; N_KEYPOINTS],
+    pick: Option<usize>,
+    place_uv: Option<[f64; 2]>,
+    line: String,
+}
+
+/// The run directory's decision log, written off the loop.
+struct Recorder {
+    to_writer: crossbeam_channel::Sender<Box<StepImage>>,
+    free: crossbeam_channel::Receiver<Box<StepImage>>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+impl Recorder {
+    fn start(dir: PathBuf, space: ActionSpace) -> std::io::Result<Recorder> {
+        std::fs::create_dir_all(&dir)?;
+        let (to_writer, from_loop) = crossbeam_channel::bounded::<Box<StepImage>>(2);
+        let (give_back, free) = crossbeam_channel::bounded::<Box<StepImage>>(2);
+        for _ in 0..2 {
+            let _ = give_back.send(Box::new(StepImage {
+                step: 0,
+                rgb: vec![0; shared_types::IMAGE_PIXELS * 3],
+                place_logits: vec![0.0; space.cell_count()],
+                uv: [[0.0; 2]; N_KEYPOINTS],
+                pick_probs: [0.0; N_KEYPOINTS],
+                pick: None,
+                place_uv: None,
+                line: String::with_capacity(2048),
+            }));
+        }
+        let thread = std::thread::Builder::new().name("inference-log".into()).spawn(move || {
+            use std::io::Write;
+            let mut log = std::fs::OpenOptions::new().create(true).append(true).open(dir.join("decisions.jsonl")).ok();
+            for mut s in from_loop {
+                if let Some(f) = log.as_mut() {
+                    let _ = writeln!(f, "{}", s.line);
+                }
+                hitch_policy::overlay::draw(&mut s.rgb, &space, &s.place_logits, &s.uv, &s.pick_probs, s.pick, s.place_uv);
+                if let Ok(png) = hitch_policy::overlay::png(&s.rgb, hitch_policy::overlay::W, hitch_policy::overlay::H) {
+                    let _ = std::fs::write(dir.join(format!("step_{:03}.png", s.step)), png);
+                }
+                let _ = give_back.send(s);
+            }
+        })?;
+        Ok(Recorder { to_writer, free, thread: Some(thread) })
     }
-    out.status = policy.status() as u32;
-    out.detail.set(policy.detail());
+
+    /// Hands the step to the writer when a buffer is free (a log behind by two steps drops this
+    /// step's image rather than wait).
+    fn record(&self, fill: impl FnOnce(&mut StepImage)) {
+        if let Ok(mut b) = self.free.try_recv() {
+            fill(&mut b);
+            let _ = self.to_writer.try_send(b);
+        }
+    }
+
+    fn finish(mut self) {
+        drop(self.to_writer);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+/// The last two RGB-D frames, held from shared memory so the frame a keypoint set came from
+/// can be fed to the model without a copy.
+struct Frames {
+    held: [Option<hitch_bus::Received<RgbdFrameV1>>; 2],
+}
+
+impl Frames {
+    fn drain(&mut self, sub: &hitch_bus::Subscriber<RgbdFrameV1>) -> Result<(), hitch_bus::ReceiveError> {
+        loop {
+            // Room for the next one: release the older of two (the subscriber lends two at most).
+            if self.held.iter().all(|h| h.is_some()) {
+                let older = if self.held[0].as_ref().map(|s| s.header.seq) < self.held[1].as_ref().map(|s| s.header.seq) { 0 } else { 1 };
+                self.held[older] = None;
+            }
+            let Some(s) = sub.receive()? else { return Ok(()) };
+            let slot = if self.held[0].is_none() { 0 } else { 1 };
+            self.held[slot] = Some(s);
+        }
+    }
+
+    fn find(&self, seq: u64) -> Option<&RgbdFrameV1> {
+        self.held.iter().flatten().map(|s| &**s).find(|f| f.header.seq == seq)
+    }
+}
+
+enum State {
+    /// Waiting for the servo to be settled (with `after_seq` completed, when known).
+    WaitSettled { after_seq: Option<u64> },
+    /// Settled: the first valid observation captured after `not_before_ns`.
+    Observe { not_before_ns: u64 },
+    Executing { seq: u64, t_ns: u64 },
 }
 
 pub fn run(ctx: &mut Context) -> anyhow::Result<()> {
+    let cfg = ctx.config.inference.clone();
+    let space = ActionSpace::from_config(&ctx.config.policy);
+    let table_z_m = ctx.config.perception.table_z_m;
     let keypoints = ctx.bus.subscriber::<KeypointSetV1>(services::KEYPOINTS)?;
-    let mut publisher = ctx.bus.publisher::<ActionV1>(services::ACTION)?;
+    let frames_sub = ctx.bus.subscriber::<RgbdFrameV1>(services::CAMERA_RGBD)?;
+    let status = ctx.bus.subscriber::<ExecutionStatusV1>(services::EXEC_STATUS)?;
+    let mut actions = ctx.bus.publisher::<ActionV1>(services::ACTION)?;
     let mut heartbeat = ctx.heartbeat()?;
     let mut flush = ctx.flush_schedule();
     let st_in = ctx.hist.stage("input_age")?;
+    let st_infer = ctx.hist.stage("infer")?;
     let st_total = ctx.hist.stage("total")?;
-    let st_out = ctx.hist.stage("output_age")?;
-    let policy = PolicyState::detect(&ctx.config.inference.model_path);
-    heartbeat.set(policy.health(), policy.detail());
-    let max_age_ns = ctx.config.inference.max_observation_age_ms * 1_000_000;
-    let wait = Duration::from_millis(ctx.config.run.heartbeat_period_ms);
+    let mut policy = PolicyState::load(&cfg.model_path, &cfg.onnxruntime_library, &space);
+    let (h, detail) = policy.health();
+    heartbeat.set(h, &detail);
+    if h != HealthState::Ok {
+        eprintln!("hitch-inference: {detail}: no action will be sent");
+    }
+    let recorder = match &ctx.run_dir {
+        Some(d) => Some(Recorder::start(d.join("inference"), space)?),
+        None => None,
+    };
+    let mut out = Inference::new(&space);
+    let mut frames = Frames { held: [None, None] };
+    let mut kp: Box<KeypointSetV1> = Box::new(unsafe { std::mem::zeroed() });
+    let mut es: Option<ExecutionStatusV1> = None;
+    let mut state = State::WaitSettled { after_seq: None };
+    let mut log: Vec<DecisionLog> = Vec::with_capacity(cfg.max_actions as usize + 1);
+    let (mut n_actions, mut failures, mut missing_frames) = (0u32, 0u32, 0u64);
+    let mut stop: Option<String> = None;
+    let mut done = false;
+    let settle_ns = cfg.settle_ms * 1_000_000;
+    let t_start = monotonic_ns();
+    let wait = Duration::from_millis(10);
 
-    while !shutdown_requested() {
+    let finished = loop {
+        if shutdown_requested() {
+            break false;
+        }
         keypoints.wait(wait)?;
-        while let Some(kp) = keypoints.receive()? {
-            let t_in = monotonic_ns();
-            ctx.hist.record(st_in, t_in.saturating_sub(kp.header.t_capture_ns));
+        frames.drain(&frames_sub)?;
+        let mut new_kp = false;
+        while let Some(k) = keypoints.receive()? {
             heartbeat.inputs_received += 1;
-            heartbeat.last_input_seq = kp.header.seq;
-            match publisher.publish(|out| answer(&kp, &policy, t_in, max_age_ns, out)) {
-                Ok(_) => {
-                    let t_out = monotonic_ns();
-                    ctx.hist.record(st_total, t_out - t_in);
-                    ctx.hist.record(st_out, t_out.saturating_sub(kp.header.t_capture_ns));
-                    heartbeat.outputs_published += 1;
-                }
-                Err(_) => heartbeat.errors += 1,
-            }
+            heartbeat.last_input_seq = k.header.seq;
+            *kp = *k;
+            new_kp = true;
+        }
+        while let Some(s) = status.receive()? {
+            es = Some(*s);
         }
         let now = monotonic_ns();
         let _ = heartbeat.tick(now);
         if flush.due(now) {
-            ctx.hist.flush()?;
+            let _ = ctx.hist.flush();
         }
+        let PolicyState::Ready(model) = &mut policy else { continue };
+        match state {
+            State::WaitSettled { after_seq } => {
+                let Some(s) = es.filter(|s| s.settled == 1 && s.t_settled_ns != 0 && after_seq.is_none_or(|a| s.last_completed_action_seq == a)) else { continue };
+                // Our seq continues after whatever the servo handled last (a restarted process,
+                // or another source earlier in the same servo's life): never a repeat.
+                actions.resume_after(s.action_seq.max(s.last_completed_action_seq));
+                state = State::Observe { not_before_ns: s.t_settled_ns + settle_ns };
+                heartbeat.set(HealthState::Ok, "observing");
+            }
+            State::Observe { not_before_ns } => {
+                if !new_kp || kp.header.t_capture_ns <= not_before_ns {
+                    continue;
+                }
+                if kp.status_code() != KeypointStatus::Valid || kp.count as usize != N_KEYPOINTS {
+                    heartbeat.set(HealthState::Degraded, "observation without 20 valid keypoints: waiting for the next");
+                    continue;
+                }
+                let t0 = monotonic_ns();
+                let input_age = t0.saturating_sub(kp.header.t_capture_ns);
+                let max_age = cfg.max_observation_age_ms * 1_000_000;
+                if input_age > max_age {
+                    heartbeat.set(HealthState::Degraded, "observation older than max_observation_age_ms: waiting for the next");
+                    continue;
+                }
+                let Some(frame) = frames.find(kp.frame_seq) else {
+                    missing_frames += 1;
+                    heartbeat.errors += 1;
+                    heartbeat.set(HealthState::Degraded, "the keypoints' frame is no longer in shared memory: waiting for the next");
+                    continue;
+                };
+                ctx.hist.record(st_in, input_age);
+                let n = N_KEYPOINTS;
+                let obs = Observation {
+                    rgb: &frame.rgb[..],
+                    keypoints_m: &kp.positions_base_m[..n],
+                    keypoint_uv: &kp.pixel_uv[..n],
+                    grasp_yaw_rad: &kp.grasp_yaw_rad[..n],
+                    camera: Camera { intrinsics: &kp.intrinsics, base_from_camera: &kp.base_from_camera, table_z_m },
+                };
+                let decision = model.decide(&obs, &mut out);
+                let t_inf = monotonic_ns();
+                ctx.hist.record(st_infer, t_inf - t0);
+                let step = log.len() as u32;
+                let mut entry = DecisionLog {
+                    step,
+                    action_seq: None,
+                    frame_seq: kp.frame_seq,
+                    keypoints_seq: kp.header.seq,
+                    done: false,
+                    done_prob: out.done_prob(),
+                    pick_index: None,
+                    pick_probs: out.pick_probs().to_vec(),
+                    rotation_bin: None,
+                    theta_deg: None,
+                    place_uv: None,
+                    place_m: None,
+                    pick_m: None,
+                    place_prob: None,
+                    input_age_ms: input_age as f64 * 1e-6,
+                    infer_ms: (t_inf - t0) as f64 * 1e-6,
+                    outcome: None,
+                };
+                let record = |entry: &DecisionLog, pick: Option<usize>, place: Option<[f64; 2]>| {
+                    if let Some(r) = &recorder {
+                        r.record(|b| {
+                            b.step = step;
+                            b.rgb.copy_from_slice(&frame.rgb[..]);
+                            b.place_logits.copy_from_slice(&out.place_logits);
+                            b.uv.copy_from_slice(&kp.pixel_uv[..N_KEYPOINTS]);
+                            b.pick_probs = out.pick_probs();
+                            b.pick = pick;
+                            b.place_uv = place;
+                            b.line.clear();
+                            b.line.push_str(&serde_json::to_string(entry).unwrap_or_default());
+                        });
+                    }
+                };
+                match decision {
+                    Ok(Decision::Done { .. }) => {
+                        entry.done = true;
+                        record(&entry, None, None);
+                        log.push(entry);
+                        done = true;
+                        break true;
+                    }
+                    Ok(Decision::Act { action: a, place_prob, .. }) => {
+                        if n_actions >= cfg.max_actions {
+                            stop = Some(format!("{} actions without the done classifier firing", cfg.max_actions));
+                            break true;
+                        }
+                        let published = actions.publish(|m| {
+                            m.header.t_capture_ns = kp.header.t_capture_ns;
+                            m.frame_seq = kp.frame_seq;
+                            m.keypoints_seq = kp.header.seq;
+                            m.status = ActionStatus::Valid as u32;
+                            m.pick_index = a.pick_index;
+                            m.pick_position_base_m = a.pick_m.map(|v| v as f32);
+                            m.grasp_yaw_rad = a.grasp_yaw_rad as f32;
+                            m.rotation_theta_rad = a.theta_rad as f32;
+                            m.place_pixel_uv = [a.place_uv[0] as f32, a.place_uv[1] as f32];
+                            m.place_position_base_m = a.place_m.map(|v| v as f32);
+                            m.done_probability = out.done_prob();
+                            m.pick_confidence = out.pick_probs()[a.pick_index as usize];
+                            m.place_confidence = place_prob;
+                            m.detail.set("policy");
+                        });
+                        let seq = match published {
+                            Ok(s) => s,
+                            Err(e) => {
+                                stop = Some(format!("cannot publish the action: {e}"));
+                                break true;
+                            }
+                        };
+                        let t_pub = monotonic_ns();
+                        ctx.hist.record(st_total, t_pub - t0);
+                        heartbeat.outputs_published += 1;
+                        n_actions += 1;
+                        entry.action_seq = Some(seq);
+                        entry.pick_index = Some(a.pick_index);
+                        entry.rotation_bin = Some(a.rotation_bin);
+                        entry.theta_deg = Some(a.theta_rad.to_degrees());
+                        entry.place_uv = Some(a.place_uv);
+                        entry.place_m = Some(a.place_m);
+                        entry.pick_m = Some(a.pick_m);
+                        entry.place_prob = Some(place_prob);
+                        record(&entry, Some(a.pick_index as usize), Some(a.place_uv));
+                        log.push(entry);
+                        heartbeat.set(HealthState::Ok, "executing");
+                        state = State::Executing { seq, t_ns: t_pub };
+                    }
+                    Err(e) => {
+                        // A decision that cannot be made (NaN outputs, an action outside the
+                        // space) never moves the arm; the next observation may do better.
+                        heartbeat.errors += 1;
+                        heartbeat.set(HealthState::Fault, &e.to_string());
+                        failures += 1;
+                        if failures >= 3 {
+                            stop = Some(format!("policy: {e}"));
+                            break true;
+                        }
+                    }
+                }
+            }
+            State::Executing { seq, t_ns } => {
+                let s = es.filter(|s| s.action_seq == seq);
+                let outcome = s.map(|s| ExecOutcome::from_u32(s.outcome));
+                match outcome {
+                    Some(ExecOutcome::Done) => {
+                        if let Some(l) = log.last_mut() {
+                            l.outcome = Some("done".into());
+                        }
+                        failures = 0;
+                        state = State::WaitSettled { after_seq: Some(seq) };
+                    }
+                    Some(o @ (ExecOutcome::Rejected | ExecOutcome::Failed)) => {
+                        let why = format!("servo: action {seq} {o:?} ({})", s.map(|s| s.detail.as_str().to_string()).unwrap_or_default());
+                        if let Some(l) = log.last_mut() {
+                            l.outcome = Some(why.clone());
+                        }
+                        failures += 1;
+                        if failures >= 3 {
+                            stop = Some(why);
+                            break true;
+                        }
+                        // A fresh observation once the servo is settled again.
+                        state = State::WaitSettled { after_seq: None };
+                    }
+                    _ if now - t_ns > cfg.action_timeout_ms * 1_000_000 => {
+                        stop = Some(format!("servo: no outcome for action {seq} within {} ms", cfg.action_timeout_ms));
+                        break true;
+                    }
+                    _ => {}
+                }
+            }
+        }
+    };
+    drop(frames);
+    if let Some(r) = recorder {
+        r.finish();
     }
-    heartbeat.set(HealthState::Stopping, "termination requested");
+    if finished {
+        let model = match &policy {
+            PolicyState::Ready(m) => m.path.display().to_string(),
+            _ => String::new(),
+        };
+        let o = Outcome { source: "model", model, done, actions: n_actions, stop, elapsed_s: (monotonic_ns() - t_start) as f64 * 1e-9, decisions: log };
+        println!("hitch-inference: outcome done {} after {} actions{} ({missing_frames} observations skipped: frame gone)", o.done, o.actions, o.stop.as_ref().map(|s| format!(", stopped: {s}")).unwrap_or_default());
+        if let Some(dir) = &ctx.run_dir {
+            std::fs::write(dir.join("outcome.json"), serde_json::to_string_pretty(&o)?)?;
+        }
+        heartbeat.set(HealthState::Stopping, if o.done { "done" } else { "stopped" });
+    } else {
+        heartbeat.set(HealthState::Stopping, "termination requested");
+    }
     let _ = heartbeat.send_now();
+    ctx.hist.flush()?;
     Ok(())
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    fn kp() -> KeypointSetV1 {
-        // SAFETY: all-zero is a valid KeypointSetV1.
-        let mut k: KeypointSetV1 = unsafe { core::mem::zeroed() };
-        k.header.seq = 11;
-        k.header.t_capture_ns = 1_000;
-        k.frame_seq = 5;
-        k
-    }
-
-    fn act(k: &KeypointSetV1, p: &PolicyState, now: u64) -> ActionV1 {
-        // SAFETY: all-zero is a valid ActionV1.
-        let mut a: ActionV1 = unsafe { core::mem::zeroed() };
-        answer(k, p, now, 1_000_000, &mut a);
-        a
-    }
-
-    #[test]
-    fn without_a_model_every_answer_is_no_model_and_carries_the_observation() {
-        let p = PolicyState::detect(Path::new("/nonexistent/model.onnx"));
-        assert!(matches!(p, PolicyState::NoModel(_)));
-        let a = act(&kp(), &p, 2_000);
-        assert_eq!(a.status_code(), ActionStatus::NoModel);
-        assert_eq!((a.frame_seq, a.keypoints_seq, a.header.t_capture_ns), (5, 11, 1_000));
-        assert_eq!(a.done, 0);
-    }
-
-    #[test]
-    fn stale_observation_is_never_valid() {
-        let p = PolicyState::NoModel("x".into());
-        let a = act(&kp(), &p, 1_000 + 2_000_000);
-        assert_eq!(a.status_code(), ActionStatus::InvalidObservation);
-    }
-
-    #[test]
-    fn a_model_file_this_build_cannot_run_is_a_model_error() {
-        let dir = std::env::temp_dir().join(format!("rh-inf-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
-        let f = dir.join("m.onnx");
-        std::fs::write(&f, b"not really").unwrap();
-        let p = PolicyState::detect(&f);
-        assert_eq!(act(&kp(), &p, 2_000).status_code(), ActionStatus::ModelError);
-        std::fs::remove_dir_all(&dir).unwrap();
-    }
 }
