@@ -1,4 +1,4 @@
-//! The expert's tie holds in the snug scenario (configs/sim_snug.toml: stiff rope–rope contact):
+//! The expert's tie holds in the default world (configs/sim.toml: stiff rope–rope contact):
 //! an episode from the crossed stratum through the servo's RTDE client, as `hitch demos` records
 //! it, is straightened, formed and passes the pull test; the same world with the soft-contact tie (tuck under the hole leg, no dress)
 //! is formed but does not hold. Two episodes, one per test (in parallel), ~2–4 min in a debug
@@ -11,7 +11,7 @@ use std::path::Path;
 
 fn snug_config() -> DemoConfig {
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
-    let cfg = Config::load(&root.join("configs/sim_snug.toml")).expect("configs/sim_snug.toml");
+    let cfg = Config::load(&root.join("configs/sim.toml")).expect("configs/sim.toml");
     let sim = SimConfig { mujoco_plugin_dir: root.join(".native/mujoco_plugin"), ..cfg.sim.clone() };
     DemoConfig::new(sim, cfg.perception.clone(), &cfg.policy)
 }
@@ -25,7 +25,7 @@ fn snug_config() -> DemoConfig {
 fn the_snug_expert_ties_a_crossed_rope_that_holds() {
     let mut cfg = snug_config();
     assert!(cfg.expert.dress_m > 0.0 && cfg.expert.dresses == 2 && cfg.expert.skip_laid, "stiff contact picks the snug tie");
-    assert_eq!(cfg.sim.rope_rest, rt_config::RopeRest::Straight, "configs/sim_snug.toml's rope has no set");
+    assert_eq!(cfg.sim.rope_rest, rt_config::RopeRest::Straight, "configs/sim.toml's rope has no set");
     cfg.sim.initial_state = rt_config::InitialStratum::Crossed;
     let dir = tempfile::tempdir().unwrap();
     let m = generate(&cfg, 1, 12, dir.path(), 1, &|_, _, _| {}).unwrap();

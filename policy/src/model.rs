@@ -33,13 +33,13 @@ pub enum ModelError {
     Library { path: PathBuf, message: String },
     #[error("no model at {0}")]
     Missing(PathBuf),
-    #[error("model {path}: cannot load: {message}")]
+    #[error("cannot load model {path}: {message}")]
     Load { path: PathBuf, message: String },
-    #[error("model {path}: {message}")]
+    #[error("{message} (model {path})")]
     Interface { path: PathBuf, message: String },
-    #[error("model {path}: metadata `{key}`: {message}")]
+    #[error("metadata `{key}`: {message} (model {path})")]
     Metadata { path: PathBuf, key: String, message: String },
-    #[error("model {path}: its {what} is {model}, the config's [policy] says {config}")]
+    #[error("the model's {what} is {model}, the config's [policy] says {config} (model {path})")]
     Mismatch { path: PathBuf, what: &'static str, model: String, config: String },
     #[error("inference failed: {0}")]
     Run(String),

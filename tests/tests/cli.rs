@@ -51,7 +51,7 @@ fn every_binary_checks_the_config_and_names_the_bad_key() {
 #[test]
 fn shipped_configs_pass_the_check() {
     let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
-    for c in ["configs/sim.toml", "configs/sim_snug.toml", "configs/robot.toml"] {
+    for c in ["configs/sim.toml", "configs/robot.toml"] {
         let o = run("hitch", &["up", "--config", root.join(c).to_str().unwrap(), "--check-config"]);
         assert!(o.status.success(), "{c}: {}", text(&o));
     }

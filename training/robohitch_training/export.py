@@ -197,6 +197,10 @@ def write_tiny(out: Path, config: Path, seed: int = 0) -> dict:
     exp = Experiment.load(config)
     torch.manual_seed(seed)
     model = RoboHitchPolicy(exp.model).eval()
+    with torch.no_grad():
+        # Random weights, but a done classifier that stays quiet (p ≈ 0.02), so the process
+        # tests see actions rather than an episode that ends at once.
+        model.done_head[-1].bias.fill_(-4.0)
     out.mkdir(parents=True, exist_ok=True)
     torch.save({"model_config": exp.model.to_json(), "state_dict": model.state_dict(), "experiment": "tiny (random weights)"}, out / "robohitch_tiny.pt")
     p = export(model, out / "robohitch_tiny.onnx", {"weights": "random (seed %d): an interface fixture, not a policy" % seed})
