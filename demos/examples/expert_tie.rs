@@ -87,12 +87,11 @@ fn main() {
     // in the kinematic cell.
     if std::env::var_os("RTDE").is_some() {
         let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
-        // [sim] and [perception] of configs/sim_snug.toml (SNUGWORLD) or configs/sim.toml, as
-        // `hitch demos --config` reads them; `crossed`, STIFF and ROPE_MU still apply, and the
-        // expert's env (TUCK, DRESS, …) as above. Without `crossed` the stratum is the config's
-        // (configs/sim_snug.toml's "random": odd seeds uncrossed, even crossed, as in `hitch demos`).
-        let file = if std::env::var_os("SNUGWORLD").is_some() { "configs/sim_snug.toml" } else { "configs/sim.toml" };
-        let full = rt_config::Config::load(&root.join(file)).expect("config");
+        // [sim] and [perception] of configs/sim.toml (the snug world; SNUGWORLD changes nothing
+        // here), as `hitch demos --config` reads them; `crossed`, STIFF and ROPE_MU still apply,
+        // and the expert's env (TUCK, DRESS, …) as above. Without `crossed` the stratum is the
+        // config's ("random": odd seeds uncrossed, even crossed, as in `hitch demos`).
+        let full = rt_config::Config::load(&root.join("configs/sim.toml")).expect("config");
         let mut sim = SimConfig { mujoco_plugin_dir: cfg.mujoco_plugin_dir.clone(), ..full.sim.clone() };
         if a.get(3).map(String::as_str) == Some("crossed") {
             sim.initial_state = rt_config::InitialStratum::Crossed;

@@ -1,4 +1,4 @@
-//! Diagnostic: for crossed seeds of configs/sim_snug.toml, the initial crossing's sign (the
+//! Diagnostic: for crossed seeds of configs/sim.toml, the initial crossing's sign (the
 //! later strand's tangent × the earlier's, seen from above), the checker's crossings and the
 //! expert's wrap sense. usage: `loop_sense SEED...` (docs/sim.md, "the rope remembers its loop")
 use hitch_demos::cell::view;
@@ -10,7 +10,7 @@ fn main() {
     let a: Vec<String> = std::env::args().collect();
     let seeds: Vec<u64> = a[1..].iter().filter_map(|s| s.parse().ok()).collect();
     let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
-    let full = rt_config::Config::load(&root.join("configs/sim_snug.toml")).expect("config");
+    let full = rt_config::Config::load(&root.join("configs/sim.toml")).expect("config");
     let mut cfg = SimConfig { mujoco_plugin_dir: concat!(env!("CARGO_MANIFEST_DIR"), "/../.native/mujoco_plugin").into(), ..full.sim.clone() };
     cfg.initial_state = rt_config::InitialStratum::Crossed;
     for seed in seeds {

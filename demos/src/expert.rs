@@ -183,26 +183,26 @@ impl ExpertParams {
     /// the slack of the turn through the nip before any load, and once more when the end still
     /// lies short of 505° (a route ended early by the pole's clearance). Strands that cannot pass through
     /// each other are what makes the dress safe; with soft contact it drags them through.
-    /// A rope already lying along the exit ray is not laid (`skip_laid`: most uncrossed seeds
-    /// of run N), and a chord may cover up to 150° (from an end lying far out the chord clears the
-    /// pole that far round: the uncrossed wrap reaches 290° in two chords; bench/README.md, run N),
-    /// 130° after a straighten.
+    /// A rope already lying along the exit ray is not laid (`skip_laid`: most uncrossed seeds),
+    /// and a chord may cover up to 150° (from an end lying far out the chord clears the pole that
+    /// far round: the uncrossed wrap reaches 290° in two chords; bench/README.md), 130° after a
+    /// straighten.
     pub fn snug() -> ExpertParams {
         ExpertParams {
             tuck: [(0.062, 325f64.to_radians()), (0.058, 400f64.to_radians()), (0.056, 480f64.to_radians())],
-            // 3 cm (ninth session) held all 7 of run F's sliding ties and 7 of its holding ones,
-            // but made others slide that hold at 2 cm (run G, bench/README.md): no better.
+            // 3 cm held 7 ties that slide at 2 cm and 7 that hold there, but made others slide
+            // that hold at 2 cm (bench/README.md, "a 3 cm dress"): no better.
             dress_m: 0.02,
             dress_round_rad: 45f64.to_radians(),
-            // Runs E and E2 (seeds 1–70): every tie whose end lay short of 500° after the
-            // dress slid (6 of 6, 2.5–3.9 cm through the nip), 60 of the 64 past 505° held.
+            // With one dress (seeds 1–70) every tie whose end lay short of 500° after it
+            // slid (6 of 6, 2.5–3.9 cm through the nip), and 60 of the 64 past 505° held.
             dresses: 2,
             dress_until_rad: 505f64.to_radians(),
             skip_laid: true,
             max_chord_rad: 150f64.to_radians(),
             // Not after a straighten: from the taut rope's end a 150° chord dragged the rope
             // round, and 3 of 21 crossed seeds (10, 28, 38) ended without the nip; at 130° all
-            // three hold (bench/README.md, run N).
+            // three hold (bench/README.md).
             max_chord_taut_rad: 130f64.to_radians(),
             ..ExpertParams::default()
         }

@@ -18,9 +18,9 @@ fn snug_config() -> DemoConfig {
 
 /// Seed 12 from the crossed stratum: the straighten pulls its curl out, the route goes round and
 /// under the standing part, one dress (two at most) draws the slack through; then it holds.
-/// With the rope remembering its initial shape (`rope_rest = "initial"`, before the fourteenth
-/// session) this seed's end went past the route without a half hitch (`REST=initial RTDE=1
-/// SNUGWORLD=1 expert_tie 12 1 crossed`): the curl came back as the end was carried.
+/// With the rope remembering its initial shape (`rope_rest = "initial"`) this seed's end went
+/// past the route without a half hitch (`REST=initial RTDE=1 expert_tie 12 1 crossed`): the curl
+/// came back as the end was carried.
 #[test]
 fn the_snug_expert_ties_a_crossed_rope_that_holds() {
     let mut cfg = snug_config();
@@ -42,8 +42,8 @@ fn the_snug_expert_ties_a_crossed_rope_that_holds() {
 }
 
 /// Negative control: the tie tucked only under the hole leg, undressed, in the same world. Seed 3
-/// (uncrossed): seed 1's loose tie, which formed until the servo's free moves got faster
-/// (sixteenth session), now ends its last chord without the nip.
+/// (uncrossed): seed 1's loose tie, which formed while the servo's free moves were slower, ends
+/// its last chord without the nip.
 #[test]
 fn the_loose_tie_does_not_hold_in_the_same_world() {
     let loose = DemoConfig { expert: ExpertParams::default(), ..snug_config() };

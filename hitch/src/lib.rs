@@ -189,3 +189,50 @@ pub fn cluster(o: &ClusterOptions) -> anyhow::Result<String> {
     hitch_npy::write::<i32>(&o.labels_out, &[n], &labels)?;
     Ok(summary.to_string())
 }
+
+/// The config at `path` with dotted `KEY=VALUE` settings (TOML values) applied on top, validated
+/// as a whole: a scenario without a file of its own.
+pub fn config_with(path: &std::path::Path, sets: &[String]) -> anyhow::Result<rt_config::Config> {
+    use anyhow::Context as _;
+    let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    if sets.is_empty() {
+        return Ok(rt_config::Config::parse(&text, path)?);
+    }
+    let mut v: toml::Table = toml::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+    for s in sets {
+        let (key, value) = s.split_once('=').with_context(|| format!("--set {s}: expected KEY=VALUE"))?;
+        let value: toml::Value = toml::from_str::<toml::Table>(&format!("v = {value}"))
+            .with_context(|| format!("--set {s}: the value is not TOML (quote strings: '\"unseen\"')"))?
+            .remove("v")
+            .context("value")?;
+        let mut parts: Vec<&str> = key.trim().split('.').collect();
+        let last = parts.pop().filter(|k| !k.is_empty()).with_context(|| format!("--set {s}: empty key"))?;
+        let mut t = &mut v;
+        for p in parts {
+            t = t.entry(p).or_insert_with(|| toml::Value::Table(toml::Table::new())).as_table_mut().with_context(|| format!("--set {s}: {p} is not a table"))?;
+        }
+        t.insert(last.to_string(), value);
+    }
+    Ok(rt_config::Config::parse(&toml::to_string(&v)?, path)?)
+}
+
+#[cfg(test)]
+mod config_with_tests {
+    use super::config_with;
+    use std::path::Path;
+
+    #[test]
+    fn settings_apply_on_top_of_the_file_and_the_whole_is_validated() {
+        let sim = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/sim.toml");
+        let base = config_with(&sim, &[]).unwrap();
+        let c = config_with(&sim, &["sim.background=\"unseen\"".into(), "sim.rope_diameter_m=0.014".into(), "policy.place_height_m=0.007".into()]).unwrap();
+        assert_eq!(c.sim.background, rt_config::Background::Unseen);
+        assert_eq!((c.sim.rope_diameter_m, c.policy.place_height_m), (0.014, 0.007));
+        assert_eq!(c.sim.rope_length_m, base.sim.rope_length_m, "the rest is the file's");
+        let e = config_with(&sim, &["sim.rope_diameter_m=0.014".into()]).unwrap_err();
+        assert!(format!("{e:#}").contains("policy.place_height_m"), "{e:#}");
+        assert!(config_with(&sim, &["sim.nonsense=1".into()]).is_err(), "unknown keys are refused");
+        assert!(config_with(&sim, &["no_equals_sign".into()]).is_err());
+        assert!(config_with(&sim, &["sim.background=unseen".into()]).is_err(), "an unquoted string is not TOML");
+    }
+}

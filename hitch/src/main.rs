@@ -175,6 +175,11 @@ enum Cmd {
         /// Skip the pull test ("holds" is then not judged).
         #[arg(long)]
         no_pull: bool,
+        /// A scenario: config keys set on top of the file, `KEY=VALUE` with a dotted key and a
+        /// TOML value (e.g. `--set sim.background='"unseen"'`, `--set sim.rope_material='"polypropylene"'`);
+        /// repeatable.
+        #[arg(long = "set", value_name = "KEY=VALUE")]
+        sets: Vec<String>,
     },
     /// Run the inference process's policy code on one recorded observation (a `step_NNN.npz` of
     /// `hitch demos` / `hitch eval`) and print one JSON line: the arg-maxes, the pick
@@ -425,8 +430,8 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             println!("{}", hitch_demos::report::summary(&m));
             Ok(if m.errors.is_empty() { ExitCode::SUCCESS } else { ExitCode::from(1) })
         }
-        Cmd::Eval { trials, seed, out, config, model, policy, workers, no_pull } => {
-            let cfg = Config::load(&config)?;
+        Cmd::Eval { trials, seed, out, config, model, policy, workers, no_pull, sets } => {
+            let cfg = hitch::config_with(&config, &sets)?;
             let mut d = hitch_demos::episode::DemoConfig::new(cfg.sim.clone(), cfg.perception.clone(), &cfg.policy);
             d.pull_test = !no_pull;
             d.max_actions = cfg.inference.max_actions;
@@ -455,7 +460,8 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             };
             let m = hitch_demos::episode::generate_with(&d, trials, seed, &out, workers, &source, &progress)?;
             let name = if policy == EvalPolicy::Model { "model" } else { "expert" };
-            let r = hitch_demos::eval::report(&m, name, (policy == EvalPolicy::Model).then(|| model_path.display().to_string()), config.display().to_string(), t0.elapsed().as_secs_f64());
+            let config_name = if sets.is_empty() { config.display().to_string() } else { format!("{} with {}", config.display(), sets.join(", ")) };
+            let r = hitch_demos::eval::report(&m, name, (policy == EvalPolicy::Model).then(|| model_path.display().to_string()), config_name, t0.elapsed().as_secs_f64());
             std::fs::write(out.join("report.json"), serde_json::to_string_pretty(&r)?)?;
             let md = hitch_demos::eval::markdown(&r);
             std::fs::write(out.join("report.md"), &md)?;

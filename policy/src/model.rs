@@ -158,10 +158,10 @@ fn dims(t: &ValueType) -> Option<(TensorElementType, Vec<i64>)> {
 impl PolicyModel {
     /// Loads and checks the model against the interface and the config's action space.
     pub fn load(path: &Path, library: &Path, space: &ActionSpace) -> Result<PolicyModel, ModelError> {
-        let env = environment(library)?;
         if !path.is_file() {
             return Err(ModelError::Missing(path.to_path_buf()));
         }
+        let env = environment(library)?;
         let load = |m: String| ModelError::Load { path: path.to_path_buf(), message: m };
         let builder = || -> Result<ort::session::builder::SessionBuilder, String> {
             let e = |e: ort::Error<ort::session::builder::SessionBuilder>| e.to_string();

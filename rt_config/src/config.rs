@@ -1093,6 +1093,29 @@ rate_hz = 500
     }
 
     #[test]
+    fn the_policy_action_space_is_checked_and_agrees_with_the_simulated_rope() {
+        let with = |extra: &str| format!("{GOOD}\n[policy]\n{extra}\n");
+        let ok = parse(&with("rotation_bins = 19\nplace_cells = [160, 120]")).unwrap();
+        assert_eq!((ok.policy.rotation_bins, ok.policy.place_cells, ok.policy.place_cell_px), (19, [160, 120], 4.0));
+        for (bad, key) in [
+            ("rotation_bins = 2", "policy.rotation_bins"),
+            ("place_cell_px = 0.0", "policy.place_cell_px"),
+            ("place_cell_px = nan", "policy.place_cell_px"),
+            ("place_cells = [0, 10]", "policy.place_cells"),
+            ("place_origin_px = [inf, 0.0]", "policy.place_origin_px"),
+            ("place_height_m = -0.001", "policy.place_height_m"),
+            ("pick_depth_m = 0.5", "policy.pick_depth_m"),
+        ] {
+            assert_eq!(parse(&with(bad)).unwrap_err().key(), Some(key), "{bad}");
+        }
+        assert!(parse(&with("nonsense = 1")).is_err(), "unknown keys are refused");
+        // With a simulated cell the policy puts rope down at the rope's radius.
+        let sim = format!("{GOOD}\n[sim]\nenabled = true\nmujoco_plugin_dir = \"x\"\nrope_diameter_m = 0.014\n");
+        assert_eq!(parse(&sim).unwrap_err().key(), Some("policy.place_height_m"));
+        assert!(parse(&format!("{sim}\n[policy]\nplace_height_m = 0.007\n")).is_ok());
+    }
+
+    #[test]
     fn stiff_rope_contact_needs_enough_solver_iterations() {
         let sim = |extra: &str| format!("{GOOD}\n[sim]\nmujoco_plugin_dir = \"x\"\n{extra}\n");
         let ok = parse(&sim("rope_contact = \"stiff\"\nsolver_iterations = 100\nrope_friction = 1.0")).unwrap();

@@ -150,7 +150,7 @@ pub struct PhysicsOptions {
     /// Stiff rope–rope contact only: the cable geoms get the stiff solref/solimp (0.005 1;
     /// 0.99 0.999 0.001) and the table and pole MuJoCo's soft defaults (0.02 1; 0.9 0.95 0.001),
     /// so by the solmix average (equal weights) rope–table and rope–pole contacts are exactly as
-    /// in the default world and only rope–rope contacts become stiff.
+    /// with soft contact (the default) and only rope–rope contacts become stiff.
     pub stiff_rope_rope: bool,
     /// CG iterations (default 15).
     pub iterations: usize,
@@ -168,8 +168,8 @@ impl Default for PhysicsOptions {
 /// The snug scenario (docs/sim.md, "Fourth round"; the tie that holds under the pull test,
 /// `HalfHitchPlan::snug`): `base` with a 0.5 m rope, the hole at 18 mm, stiff rope–rope contact,
 /// 100 CG iterations and rope friction 1.0 (nylon on nylon 0.8–1.0). All of it is `[sim]` config.
-/// configs/sim_snug.toml (the demos' world) also sets `rope_rest = "straight"`; this keeps the
-/// base's rest shape (the scripted tie's tests were measured with the initial one).
+/// configs/sim.toml (the default and the demos' world) also sets `rope_rest = "straight"`; this
+/// keeps the base's rest shape (the scripted tie's tests were measured with the initial one).
 pub fn snug_config(base: SimConfig) -> SimConfig {
     SimConfig {
         rope_length_m: 0.5,

@@ -43,7 +43,7 @@ fn rope_settles_from_the_hole_onto_the_table() {
 #[test]
 fn a_short_rope_has_a_crossed_initial_state_too() {
     // The loop is drawn in proportion to the rope: a 0.5 m rope (the snug scenario) crosses
-    // itself once as well (until the seventh session its loop lay past the end: no state).
+    // itself once as well (drawn where a 1 m rope's lies, its loop would lie past the end).
     let c = SimConfig { initial_state: InitialStratum::Crossed, ..hitch_sim::world::snug_config(cfg()) };
     let w = World::new(&c, 2, 0.5).unwrap();
     let mut cl = Vec::new();
@@ -93,8 +93,8 @@ fn grasp_lifts_a_segment_and_release_drops_it() {
 fn a_rope_lifted_by_its_end_bends_more_where_it_remembers_its_initial_loop() {
     // The cable plugin measures bending from the rest shape: by default the shape the seed built
     // the rope in, so the crossed stratum's 2π loop is stress-free and a rope hanging from its
-    // end still bends there; with `rope_rest = "straight"` it hangs straighter (the default 1 m
-    // world, soft contact: the memory does not depend on the snug scenario's keys).
+    // end still bends there; with `rope_rest = "straight"` it hangs straighter (the `[sim]`
+    // defaults' 1 m world, soft contact: the memory does not depend on the snug scenario's keys).
     let turning = |rest: RopeRest| {
         let c = SimConfig { initial_state: InitialStratum::Crossed, rope_rest: rest, ..cfg() };
         let mut w = World::new(&c, 2, 0.3).unwrap();

@@ -9,7 +9,8 @@
 //! - exactly once across a restart: killed after its action was sent, the new incarnation sends
 //!   nothing while the servo runs that action and continues with the next seq afterwards;
 //! - a missing, corrupt, wrongly shaped or NaN-producing model: a health state naming the
-//!   problem, and never an action.
+//!   problem, and never an executable action (a keypoint set is answered `NoModel` /
+//!   `ModelError` with the reason, which the servo refuses).
 
 use hitch_bus::testing::TestDomain;
 use hitch_bus::Bus;
@@ -224,6 +225,9 @@ fn one_action_after_the_settle_exactly_once_across_a_restart() {
     assert_eq!(a.header.seq, 8, "numbered after the servo's last handled action");
     assert_eq!(a.status_code(), ActionStatus::Valid);
     assert!(a.header.t_capture_ns > t_settled, "observed after the settle");
+    // It carries the observation it came from: the keypoint set's seq and capture time, whose
+    // frame it is.
+    assert!(a.keypoints_seq > 0 && a.frame_seq > 0 && a.frame_seq < 1_000_000);
     // It is what `hitch policy` computes for the same observation.
     let want = hitch_policy(&model);
     assert_eq!(a.pick_index as u64, want["pick_index"].as_u64().unwrap());
@@ -272,7 +276,14 @@ fn refuses(model: &Path, state: HealthState, detail_has: &str) {
     }
     kill(&mut p);
     assert!(seen.is_some(), "no {state:?} heartbeat naming {detail_has:?} for {}", model.display());
-    assert!(acted.is_empty(), "{}: acted with a bad model: {acted:?}", model.display());
+    assert!(acted.iter().all(|a| a.status_code() != ActionStatus::Valid), "{}: an executable action from a bad model: {acted:?}", model.display());
+    let want = if state == HealthState::NoModel { ActionStatus::NoModel } else { ActionStatus::ModelError };
+    if state != HealthState::Fault || !detail_has.contains("finite") {
+        // Every keypoint set gets the status, with the reason.
+        assert!(!acted.is_empty() && acted.iter().all(|a| a.status_code() == want && a.detail.as_str().contains(detail_has)), "{}: {acted:?}", model.display());
+    } else {
+        assert!(acted.is_empty(), "NaN outputs: no action at all: {acted:?}");
+    }
 }
 
 #[test]

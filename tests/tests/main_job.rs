@@ -3,8 +3,8 @@
 //! over RTDE — ties a half hitch, and the set stops by itself when the expert is done.
 //! A tap checks Algorithm 1's protocol on the bus: one action at a time, each computed from a
 //! keypoint set captured after the servo reported the arm settled, each answered done.
-//! The cell is the snug scenario's (configs/sim_snug.toml's physics keys, with the rope's initial
-//! rest shape, not its `rope_rest = "straight"`; `make run` runs the default world). Slow: ~3.3 min of real time in a debug build.
+//! The cell is the snug scenario's (configs/sim.toml's physics keys, with the rope's initial rest
+//! shape, not its `rope_rest = "straight"`; `make run` runs configs/sim.toml itself). Slow: ~3.3 min of real time in a debug build.
 
 use hitch_bus::testing::TestDomain;
 use hitch_bus::Bus;
@@ -41,10 +41,10 @@ seed = 3
 bind_ip = "{host}"
 initial_state = "uncrossed"
 mujoco_plugin_dir = "{plugins}"
-# The snug scenario (configs/sim_snug.toml). In the default world (1 m rope, soft contact at 15
-# iterations) this test failed 2 of 6 real-time runs on an idle machine: physics diverged
-# during the lay (t = 11.3 s), or a lay retry led to a last chord without the nip. 100
-# episodes of the snug scenario had no divergence (bench/README.md, run F).
+# The snug scenario (configs/sim.toml). In the soft world (the `[sim]` defaults: 1 m rope, soft
+# contact at 15 iterations) this test failed 2 of 6 real-time runs on an idle machine: physics
+# diverged during the lay (t = 11.3 s), or a lay retry led to a last chord without the nip. 100
+# episodes of the snug scenario had no divergence (bench/README.md).
 rope_length_m = 0.5
 hole_height_m = 0.018
 rope_contact = "stiff"

@@ -17,8 +17,10 @@
 //! Each decision goes to `<run_dir>/inference/decisions.jsonl` and `step_NNN.png` (written by a
 //! helper thread, off the loop); at the end `<run_dir>/outcome.json`. A model that is missing
 //! (health `no model`) or unusable (health `fault`, naming the problem: corrupt, wrong inputs,
-//! outputs or action space) never yields an action; NaN outputs are a fault for that decision.
-//! Stages: `input_age` (keypoints at decision), `infer`, `total` (observation → action published).
+//! outputs or action space) never yields an executable action: every keypoint set is answered
+//! with one `NoModel` / `ModelError` action carrying the reason, which the servo refuses. NaN
+//! outputs are a fault for that decision (no action). Stages: `input_age` (keypoints at
+//! decision), `infer`, `total` (observation → action published), `output_age`.
 
 use hitch_bus::shutdown_requested;
 use hitch_policy::model::{Decision, Inference, ModelError, Observation, PolicyModel, N_KEYPOINTS};
@@ -207,6 +209,7 @@ pub fn run(ctx: &mut Context) -> anyhow::Result<()> {
     let st_in = ctx.hist.stage("input_age")?;
     let st_infer = ctx.hist.stage("infer")?;
     let st_total = ctx.hist.stage("total")?;
+    let st_out = ctx.hist.stage("output_age")?;
     let mut policy = PolicyState::load(&cfg.model_path, &cfg.onnxruntime_library, &space);
     let (h, detail) = policy.health();
     heartbeat.set(h, &detail);
@@ -251,7 +254,35 @@ pub fn run(ctx: &mut Context) -> anyhow::Result<()> {
         if flush.due(now) {
             let _ = ctx.hist.flush();
         }
-        let PolicyState::Ready(model) = &mut policy else { continue };
+        let model = match &mut policy {
+            PolicyState::Ready(m) => m,
+            unusable @ (PolicyState::NoModel(_) | PolicyState::Unusable(_)) => {
+                let (status, why) = match unusable {
+                    PolicyState::NoModel(w) => (ActionStatus::NoModel, w.as_str()),
+                    PolicyState::Unusable(w) => (ActionStatus::ModelError, w.as_str()),
+                    PolicyState::Ready(_) => (ActionStatus::ModelError, ""),
+                };
+                // No usable model: a status for the bus, never an executable action.
+                if new_kp {
+                    let t_in = monotonic_ns();
+                    ctx.hist.record(st_in, t_in.saturating_sub(kp.header.t_capture_ns));
+                    let published = actions.publish(|m| {
+                        m.header.t_capture_ns = kp.header.t_capture_ns;
+                        m.frame_seq = kp.frame_seq;
+                        m.keypoints_seq = kp.header.seq;
+                        m.status = status as u32;
+                        m.detail.set(why);
+                    });
+                    if published.is_ok() {
+                        let t_out = monotonic_ns();
+                        ctx.hist.record(st_total, t_out - t_in);
+                        ctx.hist.record(st_out, t_out.saturating_sub(kp.header.t_capture_ns));
+                        heartbeat.outputs_published += 1;
+                    }
+                }
+                continue;
+            }
+        };
         match state {
             State::WaitSettled { after_seq } => {
                 let Some(s) = es.filter(|s| s.settled == 1 && s.t_settled_ns != 0 && after_seq.is_none_or(|a| s.last_completed_action_seq == a)) else { continue };
@@ -367,6 +398,7 @@ pub fn run(ctx: &mut Context) -> anyhow::Result<()> {
                         };
                         let t_pub = monotonic_ns();
                         ctx.hist.record(st_total, t_pub - t0);
+                        ctx.hist.record(st_out, t_pub.saturating_sub(kp.header.t_capture_ns));
                         heartbeat.outputs_published += 1;
                         n_actions += 1;
                         entry.action_seq = Some(seq);

@@ -49,7 +49,7 @@ impl Default for MotionParams {
             lift_m: 0.06,
             speed_m_s: 0.20,
             // At 0.2 m/s, 0.4 m/s² and 0.75 rad/s² these two moves were 12 of an action's 22 s
-            // of sim time (the demos' physics, run L); now ~6 s.
+            // of sim time (the demos' physics, bench/README.md); now ~6 s.
             free_speed_m_s: 0.5,
             free_accel_m_s2: 0.5,
             // Wrist 3 follows the yaw almost one to one: under its 1.4 rad/s² limit.
