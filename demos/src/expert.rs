@@ -378,6 +378,51 @@ impl Expert {
         Expert { p, frame: None, phase: Some(Phase::Lay), attempt: 0, rng: SplitMix64::new(seed ^ 0x6578_7065_7274), target: None, picked_arc_m: 0.0, lay_clipped: false, straighten_checked: false, straightened: false, backed_out: 0, dressed: 0, re_tucked: 0, actions: 0, retries: 0 }
     }
 
+    /// An expert taking over the rope as it lies now, its phase decided from this state alone (no
+    /// seed history, no recorded plan): the resumable expert that labels the states a learned
+    /// policy visits (DAgger) and finishes a tie from any intermediate state.
+    ///
+    /// From the end's unwrapped angle round the pole (α, wrap sense from the side the end lies
+    /// on) and the checker's diagram: a rope that crosses itself before it is wound is
+    /// straightened first; an end not yet round to the wrap's start is laid (or, lying along the
+    /// exit ray already, routed); an end on the route is routed on from its next way-point; an
+    /// end past the route with a half hitch is dressed while it lies short of `dress_until_rad`
+    /// (else the tie is complete: `next_action` says done); past the route without one, it is
+    /// backed out (when the parameters allow) or routed again.
+    pub fn resume(p: ExpertParams, seed: u64, v: &RopeView) -> Expert {
+        let mut e = Expert::new(p, seed);
+        let f = e.frame(v);
+        let a_end = unwrapped_alpha(v, &f).last().map(|x| x.1).unwrap_or(0.0);
+        let route = e.route();
+        let route_end = route.last().map(|w| w.1).unwrap_or(0.0);
+        let d = diagram(v);
+        let half_hitch = d.as_ref().is_some_and(|d| d.valid && d.half_hitch);
+        let crossed = d.as_ref().is_some_and(|d| d.crossings_raw > 0);
+        e.straighten_checked = true;
+        e.phase = Some(if a_end < p.wrap_from_rad - 10f64.to_radians() {
+            if crossed && a_end.abs() < FRAC_PI_2 && p.straighten_frac > 0.0 {
+                Phase::Straighten
+            } else {
+                Phase::Lay
+            }
+        } else if a_end < route_end - 5f64.to_radians() {
+            Phase::Route(0)
+        } else if half_hitch {
+            if p.dress_m > 0.0 && a_end < p.dress_until_rad {
+                Phase::Dress
+            } else {
+                e.phase = None;
+                return e;
+            }
+        } else if p.back_outs > 0 {
+            e.backed_out = 1;
+            Phase::BackOut
+        } else {
+            Phase::Route(0)
+        });
+        e
+    }
+
     /// The wrap sense (+1 counter-clockwise seen from above), once the first action chose it.
     pub fn sense(&self) -> Option<f64> {
         self.frame.map(|f| f.sense)

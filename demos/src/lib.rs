@@ -3,6 +3,7 @@
 //! ([`episode`]) and closed-loop evaluation of the learned policy ([`eval`]).
 
 pub mod cell;
+pub mod dagger;
 pub mod episode;
 pub mod eval;
 pub mod expert;

@@ -181,6 +181,18 @@ enum Cmd {
         #[arg(long = "set", value_name = "KEY=VALUE")]
         sets: Vec<String>,
     },
+    /// DAgger's labelling step: every state the policy visited in a `hitch eval` directory,
+    /// labelled with the action of the expert resumed from that state alone (quantized to the
+    /// policy's action space), written as a demonstration directory the training reads.
+    Dagger {
+        /// The `hitch eval` output directory.
+        #[arg(long)]
+        from: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value = "configs/sim.toml")]
+        config: PathBuf,
+    },
     /// Run the inference process's policy code on one recorded observation (a `step_NNN.npz` of
     /// `hitch demos` / `hitch eval`) and print one JSON line: the arg-maxes, the pick
     /// probabilities, θ, the place pixel and point, the done probability. Camera intrinsics from
@@ -477,6 +489,13 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             let mut out = hitch_policy::Inference::new(&space);
             let decision = m.decide(&obs.observation(cfg.perception.table_z_m), &mut out)?;
             println!("{}", serde_json::to_string(&hitch::policy_cli::answer(&space, &out, &decision))?);
+            Ok(ExitCode::SUCCESS)
+        }
+        Cmd::Dagger { from, out, config } => {
+            let cfg = Config::load(&config)?;
+            let d = hitch_demos::episode::DemoConfig::new(cfg.sim.clone(), cfg.perception.clone(), &cfg.policy);
+            let s = hitch_demos::dagger::relabel(&d.expert, &d.action_space, d.pick_label_max_m, &from, &out)?;
+            println!("{}", serde_json::to_string(&s)?);
             Ok(ExitCode::SUCCESS)
         }
         Cmd::Check { centreline, pole, diameter } => {

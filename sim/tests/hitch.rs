@@ -2,9 +2,10 @@
 //! checker accepts; its negative controls (end laid over, tuck skipped, ¾ wrap) are rejected;
 //! the same seed gives the same rope bit for bit. And the pull test ("holds", docs/sim.md: the
 //! standing part pulled where it enters the turn, rope–table friction lowered for the test):
-//! an untucked wrap fails it. The default tie does not pass the pull test (ignored test below);
-//! the snug tie in the snug scenario (`snug_config`: stiff rope–rope contact) does, and its
-//! negative controls do not.
+//! an untucked wrap fails it. The snug tie in the snug world (`snug_config`: stiff rope–rope
+//! contact, the world of configs/sim.toml) holds under the snug pull test, and its negative
+//! controls do not; the soft-contact tie of `SimConfig::default()` slides (it is no config's
+//! world any more).
 
 use hitch_sim::hitch_test::{diagram, pull_test, PullTest};
 use hitch_sim::scripted::{ExecParams, Executor, HalfHitchPlan, TieOutcome, TieVariant};
@@ -80,16 +81,6 @@ fn the_pull_test_rejects_an_untucked_wrap() {
     assert_eq!(t.world.table_friction(), mu, "the pull test restores the table's friction");
     assert!(!p.holds);
     assert!(p.end_move_m > PullTest::default().max_end_move_m, "the untucked end slides: {p:?}");
-}
-
-#[test]
-#[ignore = "the default world's tie is formed but does not hold: under the standing-part pull it slides below 2 N (5 N is the load), the end comes back through the nip, whose over strand (the slack standing part at the hole) carries no load; the snug scenario's tie holds (tests below; docs/sim.md, 'Pull test')"]
-fn a_scripted_half_hitch_holds_under_the_pull_test() {
-    let mut t = tie(1, TieVariant::HalfHitch);
-    let f = t.plan.frame_with_sense(&t.world, t.out.sense);
-    let p = pull_test(&mut t.world, &mut t.ex, &f, &PullTest::default()).unwrap();
-    eprintln!("{p:?}");
-    assert!(p.holds, "{:?}", p.reasons);
 }
 
 /// Ties `variant` of `HalfHitchPlan::snug` in the snug scenario and runs `PullTest::snug` (the

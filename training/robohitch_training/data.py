@@ -28,6 +28,8 @@ IMAGE_H, IMAGE_W = 480, 640
 FORMAT = "robohitch-demos"
 FORMAT_VERSION = 2
 COMPACT_FORMAT = "robohitch-compact"
+# Episode ids of relabelled (DAgger) episodes: their seed plus this.
+RELABELLED_EPISODE_OFFSET = 10_000_000
 
 
 class DatasetError(Exception):
@@ -222,10 +224,13 @@ def load_demos(sources: list[Path], image_scale: int = 4, only_successful: bool 
             elif a != space:
                 raise DatasetError(f"{ep_path}: action space {a} differs from {space_from}'s {space}")
             summ = ep["summary"]
-            if only_successful and not (summ.get("formed") and summ.get("holds") is not False):
+            # States a policy visited, relabelled by the expert (`hitch dagger`): every labelled
+            # state counts, whatever the trial's outcome; their episodes are numbered apart.
+            relabelled = ep.get("relabelled_by") == "expert"
+            if only_successful and not relabelled and not (summ.get("formed") and summ.get("holds") is not False):
                 skipped += 1
                 continue
-            seed = int(summ["seed"])
+            seed = int(summ["seed"]) + (RELABELLED_EPISODE_OFFSET if relabelled else 0)
             if seed in seen_seeds:
                 raise DatasetError(f"{ep_path}: seed {seed} appears twice in the sources")
             seen_seeds.add(seed)
