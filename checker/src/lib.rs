@@ -1,6 +1,6 @@
 //! Hitch checker on a rope centreline around a vertical pole.
 //!
-//! Implements the planar-diagram test of `shared/docs/hitch.md`:
+//! Implements the planar-diagram test of `docs/hitch.md`:
 //! drop samples inside the pole, resample and lightly smooth, project along the pole axis
 //! (the pole becomes a puncture point), find self-crossings, simplify with pole-aware
 //! Reidemeister moves, then look for a half hitch / clove hitch among the surviving crossings.

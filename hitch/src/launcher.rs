@@ -34,6 +34,8 @@ pub struct UpOptions {
     pub until_exit: Option<String>,
     /// Override the config's action source (which of `[inference]` and `[expert]` is enabled).
     pub action_source: Option<ActionSource>,
+    /// Dotted `KEY=VALUE` settings on top of the config (e.g. `sim.seed=10001`).
+    pub sets: Vec<String>,
 }
 
 /// Who chooses the actions: the learned policy (`hitch-inference`) or the scripted expert.
@@ -43,22 +45,25 @@ pub enum ActionSource {
     Expert,
 }
 
-/// The config the set runs with: the file's, with the action source overridden when asked,
-/// written to `<run_dir>/config.toml` (the run directory records what ran) and validated.
-pub fn effective_config(path: &Path, source: Option<ActionSource>, run_dir: &Path) -> anyhow::Result<(Config, PathBuf)> {
+/// The config the set runs with: the file's, with the action source overridden and `sets`
+/// applied when asked, written to `<run_dir>/config.toml` (the run directory records what ran)
+/// and validated.
+pub fn effective_config(path: &Path, source: Option<ActionSource>, sets: &[String], run_dir: &Path) -> anyhow::Result<(Config, PathBuf)> {
     let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-    let text = match source {
-        None => text,
-        Some(src) => {
-            let mut v: toml::Table = toml::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+    let text = if source.is_none() && sets.is_empty() {
+        text
+    } else {
+        let mut v: toml::Table = toml::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+        if let Some(src) = source {
             for (section, on) in [("inference", src == ActionSource::Model), ("expert", src == ActionSource::Expert)] {
                 let t = v.entry(section).or_insert_with(|| toml::Value::Table(toml::Table::new()));
                 if let Some(t) = t.as_table_mut() {
                     t.insert("enabled".into(), toml::Value::Boolean(on));
                 }
             }
-            format!("# {} with the action source set to {src:?} by `hitch up --action-source`.\n{}", path.display(), toml::to_string(&v)?)
         }
+        crate::apply_sets(&mut v, sets)?;
+        format!("# {} with `hitch up` settings: action source {source:?}, {sets:?}.\n{}", path.display(), toml::to_string(&v)?)
     };
     let out = run_dir.join("config.toml");
     std::fs::write(&out, &text).with_context(|| format!("writing {}", out.display()))?;
@@ -318,7 +323,7 @@ pub fn up(opts: &UpOptions) -> anyhow::Result<UpOutcome> {
         }
         None => new_run_dir(&file_config.run.dir)?,
     };
-    let (config, config_abs) = effective_config(&opts.config_path, opts.action_source, &run_dir)?;
+    let (config, config_abs) = effective_config(&opts.config_path, opts.action_source, &opts.sets, &run_dir)?;
     std::fs::create_dir_all(run_dir.join("logs"))?;
     let bus = Bus::open(&config.bus, &format!("hitch-launcher-{}", std::process::id()), ProcessId::Launcher)?;
     let heartbeats = bus.subscriber::<HeartbeatV1>(services::HEARTBEAT)?;

@@ -190,15 +190,9 @@ pub fn cluster(o: &ClusterOptions) -> anyhow::Result<String> {
     Ok(summary.to_string())
 }
 
-/// The config at `path` with dotted `KEY=VALUE` settings (TOML values) applied on top, validated
-/// as a whole: a scenario without a file of its own.
-pub fn config_with(path: &std::path::Path, sets: &[String]) -> anyhow::Result<rt_config::Config> {
+/// Applies dotted `KEY=VALUE` settings (TOML values) to a parsed config table.
+pub fn apply_sets(v: &mut toml::Table, sets: &[String]) -> anyhow::Result<()> {
     use anyhow::Context as _;
-    let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-    if sets.is_empty() {
-        return Ok(rt_config::Config::parse(&text, path)?);
-    }
-    let mut v: toml::Table = toml::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
     for s in sets {
         let (key, value) = s.split_once('=').with_context(|| format!("--set {s}: expected KEY=VALUE"))?;
         let value: toml::Value = toml::from_str::<toml::Table>(&format!("v = {value}"))
@@ -207,12 +201,25 @@ pub fn config_with(path: &std::path::Path, sets: &[String]) -> anyhow::Result<rt
             .context("value")?;
         let mut parts: Vec<&str> = key.trim().split('.').collect();
         let last = parts.pop().filter(|k| !k.is_empty()).with_context(|| format!("--set {s}: empty key"))?;
-        let mut t = &mut v;
+        let mut t = &mut *v;
         for p in parts {
             t = t.entry(p).or_insert_with(|| toml::Value::Table(toml::Table::new())).as_table_mut().with_context(|| format!("--set {s}: {p} is not a table"))?;
         }
         t.insert(last.to_string(), value);
     }
+    Ok(())
+}
+
+/// The config at `path` with dotted `KEY=VALUE` settings applied on top, validated as a whole:
+/// a scenario without a file of its own.
+pub fn config_with(path: &std::path::Path, sets: &[String]) -> anyhow::Result<rt_config::Config> {
+    use anyhow::Context as _;
+    let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    if sets.is_empty() {
+        return Ok(rt_config::Config::parse(&text, path)?);
+    }
+    let mut v: toml::Table = toml::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+    apply_sets(&mut v, sets)?;
     Ok(rt_config::Config::parse(&toml::to_string(&v)?, path)?)
 }
 

@@ -51,6 +51,10 @@ enum Cmd {
         /// `expert` (the scripted expert of the simulated cell).
         #[arg(long, value_enum)]
         action_source: Option<SourceArg>,
+        /// Config keys set on top of the file, `KEY=VALUE` (dotted key, TOML value, e.g.
+        /// `--set sim.seed=10001`); repeatable. The run directory's config.toml records them.
+        #[arg(long = "set", value_name = "KEY=VALUE")]
+        sets: Vec<String>,
     },
     /// Health of a running process set (from its heartbeats).
     Status {
@@ -291,7 +295,7 @@ fn main() -> ExitCode {
 
 fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     match cli.command {
-        Cmd::Up { config, check_config, duration_s, run_dir, quiet, until_exit, action_source } => {
+        Cmd::Up { config, check_config, duration_s, run_dir, quiet, until_exit, action_source, sets } => {
             if check_config {
                 return Ok(match Config::load(&config) {
                     Ok(_) => {
@@ -319,6 +323,7 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                     SourceArg::Model => hitch::launcher::ActionSource::Model,
                     SourceArg::Expert => hitch::launcher::ActionSource::Expert,
                 }),
+                sets,
             };
             let outcome = hitch::launcher::up(&opts)?;
             if !quiet {

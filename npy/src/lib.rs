@@ -212,12 +212,9 @@ mod tests {
     }
 
     #[test]
-    fn reads_numpy_written_shared_clouds() {
-        let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/data/clouds/rope_5k.npy");
-        if !p.exists() {
-            // shared/ sits beside the repository in every checkout and in CI.
-            panic!("missing {}", p.display());
-        }
+    fn reads_numpy_written_fixture_clouds() {
+        let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("../tests/fixtures/clouds/rope_5k.npy");
+        assert!(p.exists(), "missing {}", p.display());
         let a = read::<f32>(&p).unwrap();
         assert_eq!(a.shape, vec![5000, 3]);
         assert!(a.data.iter().all(|v| v.is_finite()));

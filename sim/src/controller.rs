@@ -2,7 +2,7 @@
 //! runtime state, servoj/servol tracking with lookahead and gain, the path sanity check
 //! (protective stop on target jumps), `rtde_set_watchdog`, and a native stand-in for the
 //! control script that the PyPI `ur-rtde` RTDEControlInterface uploads (its register handshake,
-//! `../shared/docs/rtde.md`). One [`Controller::step`] is one 2 ms controller cycle.
+//! docs/sim.md, "The controller"). One [`Controller::step`] is one 2 ms controller cycle.
 
 use hitch_rtde::fields::{input_double_register, input_int_register, output_int_register, slot};
 use hitch_rtde::server::{CycleIo, DashboardCommand, ScriptProgram};

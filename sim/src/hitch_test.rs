@@ -1,7 +1,7 @@
-//! "Formed" and "holds" for a tie on the [`World`] (`../shared/docs/hitch.md`): the checker's
+//! "Formed" and "holds" for a tie on the [`World`] (`docs/hitch.md`): the checker's
 //! diagram test on the ground-truth centreline, and a pull test.
 //!
-//! **Pull test** (`../shared/docs/hitch.md`). The rope's root is anchored in the hole, so the
+//! **Pull test** (`docs/hitch.md`). The rope's root is anchored in the hole, so the
 //! load goes in where the standing part enters the turn ([`Load::StandingPart`], the default)
 //! or on the turn itself ([`Load::Turn`], pulled radially): the rope is grasped and pulled at
 //! `speed_m_s` for `distance_m` or until the grasp's force reaches `max_force_n` (hitch.md's
@@ -62,7 +62,7 @@ pub struct PullTest {
     /// `turn_winding_turns`) instead of the whole rope: with the table made slippery the tail
     /// beyond the nip swings round the pole without the hitch changing.
     pub winding_to_nip: bool,
-    /// Load limit (`../shared/docs/hitch.md`: "about 10 cm … or up to ~5 N"): the hand stops
+    /// Load limit (`docs/hitch.md`: "about 10 cm … or up to ~5 N"): the hand stops
     /// where the grasp's force first reaches this and holds there; taut then means the force
     /// reached it (instead of the lag gauge). None pulls the full distance whatever the force
     /// (the grasp slips at its ~600 N limit).
@@ -92,7 +92,7 @@ impl Default for PullTest {
 impl PullTest {
     /// The pull test for the snug tie (docs/sim.md, "Pull test"): the turn grasped half a turn
     /// round and pulled radially ([`Load::Turn`]; with a snug turn the standing-part grasp lands
-    /// on the hole leg) up to 10 cm or 5 N as `../shared/docs/hitch.md` asks, held 2 s; taut =
+    /// on the hole leg) up to 10 cm or 5 N as `docs/hitch.md` asks, held 2 s; taut =
     /// the load reached 5 N; slip judged by the rope drawn through the nip (≤ 2 cm) and the
     /// winding by the turn up to the nip.
     pub fn snug() -> Self {

@@ -8,7 +8,7 @@
 //!   hole are excluded (the hole's clearance).
 //! - **Contacts.** Stiff contacts on rope and pole (solref 0.005, solimp 0.99 0.999 0.001),
 //!   elliptic cones, condim 3: with MuJoCo's defaults the rope sinks into the pole and passes
-//!   through itself (`../shared/docs/mujoco.md`).
+//!   through itself (docs/sim.md).
 //! - **Grasp.** A mocap "handle" follows the TCP. Closing the gripper welds the handle to the rope
 //!   segment between the fingers (one inactive weld per segment, the nearest within reach is
 //!   switched on, the handle first placed exactly at the segment so nothing jerks). The weld is
@@ -499,7 +499,7 @@ impl World {
         self.model.geom_friction()[self.table_geom()][0]
     }
 
-    /// For a pull test (`../shared/docs/hitch.md`: the table must not hold the knot): rope–table
+    /// For a pull test (`docs/hitch.md`: the table must not hold the knot): rope–table
     /// contacts with sliding friction `mu` and otherwise exactly the contact they had; `None`
     /// restores the model as built. Rope–pole and rope–rope contacts are untouched.
     ///

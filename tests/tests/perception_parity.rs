@@ -1,5 +1,5 @@
 //! Parity of `hitch cluster` with scikit-learn (DBSCAN, KMeans) and numpy (SVD), pinned in
-//! scripts/requirements.txt, on the shared rope clouds and on random clouds. The comparison is
+//! scripts/requirements.txt, on the fixture rope clouds (tests/fixtures/clouds) and on random clouds. The comparison is
 //! tests/python/check_clustering.py, run with the project's .venv (scripts/setup.sh).
 
 use hitch_tests::bin;
@@ -52,30 +52,30 @@ fn check(cloud: &Path, eps: f64, min_samples: usize, with_keypoints: bool) {
     eprintln!("{report}");
 }
 
-fn shared(name: &str) -> PathBuf {
-    let p = repo().join("../shared/data/clouds").join(name);
-    assert!(p.is_file(), "{} is missing (shared/ sits beside the repository)", p.display());
+fn fixture_cloud(name: &str) -> PathBuf {
+    let p = repo().join("tests/fixtures/clouds").join(name);
+    assert!(p.is_file(), "{} is missing", p.display());
     p
 }
 
 #[test]
-fn shared_5k_cloud_matches_sklearn_and_numpy() {
-    check(&shared("rope_5k.npy"), 0.015, 10, true);
+fn fixture_5k_cloud_matches_sklearn_and_numpy() {
+    check(&fixture_cloud("rope_5k.npy"), 0.015, 10, true);
 }
 
 #[test]
-fn shared_native640_cloud_matches_sklearn_and_numpy() {
-    check(&shared("rope_native640.npy"), 0.015, 10, true);
+fn fixture_native640_cloud_matches_sklearn_and_numpy() {
+    check(&fixture_cloud("rope_native640.npy"), 0.015, 10, true);
 }
 
 #[test]
 fn shared_20k_cloud_matches_sklearn_and_numpy() {
-    check(&shared("rope_20k.npy"), 0.015, 10, true);
+    check(&fixture_cloud("rope_20k.npy"), 0.015, 10, true);
 }
 
 #[test]
 fn shared_60k_cloud_matches_sklearn_and_numpy() {
-    check(&shared("rope_60k.npy"), 0.015, 10, true);
+    check(&fixture_cloud("rope_60k.npy"), 0.015, 10, true);
 }
 
 /// Random clouds: uniform clutter, dense blobs and curves, at several eps / min_samples.

@@ -31,7 +31,7 @@ struct Args {
     /// K-means restarts (as perception.kmeans_n_init).
     #[arg(long, default_value_t = 10)]
     n_init: usize,
-    #[arg(long, default_value = "../shared/data/clouds")]
+    #[arg(long, default_value = "tests/fixtures/clouds")]
     clouds: PathBuf,
     /// Profile aid: run only DBSCAN on this shared cloud (5k, 20k, 60k, native640) and exit.
     #[arg(long)]

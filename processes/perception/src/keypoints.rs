@@ -724,9 +724,9 @@ mod tests {
     }
 
     #[test]
-    fn shuffled_shared_native_cloud_gives_the_same_keypoint_set() {
+    fn shuffled_native_fixture_cloud_gives_the_same_keypoint_set() {
         // A real-looking cloud with flying pixels, colour bleed, table blobs and speckle.
-        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/clouds/rope_native640.npy");
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tests/fixtures/clouds/rope_native640.npy");
         let a = hitch_npy::read::<f32>(&path).unwrap();
         let cloud: Vec<[f32; 3]> = a.data.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
         let mut rev = cloud.clone();
