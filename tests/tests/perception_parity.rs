@@ -69,12 +69,12 @@ fn fixture_native640_cloud_matches_sklearn_and_numpy() {
 }
 
 #[test]
-fn shared_20k_cloud_matches_sklearn_and_numpy() {
+fn fixture_20k_cloud_matches_sklearn_and_numpy() {
     check(&fixture_cloud("rope_20k.npy"), 0.015, 10, true);
 }
 
 #[test]
-fn shared_60k_cloud_matches_sklearn_and_numpy() {
+fn fixture_60k_cloud_matches_sklearn_and_numpy() {
     check(&fixture_cloud("rope_60k.npy"), 0.015, 10, true);
 }
 
