@@ -36,7 +36,7 @@ train:
 ablations:
 	./scripts/setup.sh
 	for v in a b c; do .venv/bin/python -m robohitch_training.train --config training/configs/$$v.toml --data $(DATA) --out runs/training/ablations --ship runs/training/ablations/models || exit 1; done
-	.venv/bin/python -m robohitch_training.curves --out models/ablations_loss.png runs/training/ablations/ablation_A_result.json runs/training/ablations/ablation_B_result.json runs/training/ablations/ablation_C_result.json runs/training/robohitch/robohitch_result.json
+	.venv/bin/python -m robohitch_training.curves --out models/ablations_loss.png --table models/ablations.md runs/training/ablations/ablation_A_result.json runs/training/ablations/ablation_B_result.json runs/training/ablations/ablation_C_result.json runs/training/robohitch/robohitch_result.json
 
 ## Closed-loop evaluation of the shipped model on 50 held-out seeds (10001-10050).
 TRIALS ?= 50

@@ -5,7 +5,7 @@
 # (copy target/release/bench-perception aside after building each version.)
 # AB_FLAGS (default "--reshuffle --evict-kib 8192"): each run on a fresh permutation of the cloud
 # with DBSCAN's buffers cold, as frames come; back to back on one order the branch predictor
-# learns the run (5k: 2–3× faster than in the full run). Binaries before the thirteenth session: AB_FLAGS="".
+# learns the run (5k: 2–3× faster than in the full run). Binaries before b8a2907 (2026-12-20): AB_FLAGS="".
 set -euo pipefail
 flags=${AB_FLAGS---reshuffle --evict-kib 8192}
 reps=$1 rounds=$2 clouds=$3

@@ -1,11 +1,10 @@
 //! The expert's tie holds in the default world (configs/sim.toml: stiff rope–rope contact):
 //! an episode from the crossed stratum through the servo's RTDE client, as `hitch demos` records
-//! it, is straightened, formed and passes the pull test; the same world with the soft-contact tie (tuck under the hole leg, no dress)
-//! is formed but does not hold. Two episodes, one per test (in parallel), ~2–4 min in a debug
+//! it, is straightened, formed and passes the pull test. The pull test's negative controls in this
+//! world (untucked wraps, loose tucks) are sim/tests/hitch.rs. One episode, ~2–4 min in a debug
 //! build (100 solver iterations).
 
 use hitch_demos::episode::{generate, DemoConfig};
-use hitch_demos::expert::ExpertParams;
 use rt_config::{Config, SimConfig};
 use std::path::Path;
 
@@ -40,18 +39,3 @@ fn the_snug_expert_ties_a_crossed_rope_that_holds() {
     assert!(!phases.contains(&"lay"), "the straighten laid the standing part: {phases:?}");
     assert_eq!(e.holds, Some(true), "seed 12: {:?}", e.holds_reasons);
 }
-
-/// Negative control: the tie tucked only under the hole leg, undressed, in the same world. Seed 3
-/// (uncrossed): seed 1's loose tie, which formed while the servo's free moves were slower, ends
-/// its last chord without the nip.
-#[test]
-fn the_loose_tie_does_not_hold_in_the_same_world() {
-    let loose = DemoConfig { expert: ExpertParams::default(), ..snug_config() };
-    let dir = tempfile::tempdir().unwrap();
-    let m = generate(&loose, 1, 3, dir.path(), 1, &|_, _, _| {}).unwrap();
-    assert!(m.errors.is_empty(), "{:?}", m.errors);
-    let e = &m.episodes[0];
-    assert!(e.formed, "loose tie, seed 3: {:?}", e.stop);
-    assert_eq!(e.holds, Some(false), "the loose tie should slide");
-}
-

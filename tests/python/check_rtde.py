@@ -49,7 +49,7 @@ def main():
     # step — each with a mean of exactly one cycle. What the server must show: every step whole
     # 2 ms cycles, the mean one cycle per sample (a server that skipped or doubled cycles fails
     # it), most steps exactly one (a server repeating each package fails that), and steps over
-    # 4 ms rare. Thirteenth session, two clean CI runs on this VM: 10 of 419 steps of 6 ms
+    # 4 ms rare. On 2026-12-20, two clean CI runs on this VM: 10 of 419 steps of 6 ms
     # (2.4 %), then 460 samples in 1 s with a mean step of 2.11 ms: the recorder thread, not the
     # server, fell behind. So the limits are 10 %: a server that doubles, halves or repeats
     # cycles still fails them; whole cycles is the exact check.

@@ -219,7 +219,7 @@ def pretrain(model: RoboHitchPolicy, s: D.CompactSet, idx: np.ndarray, t: TrainC
         curve = []
         for ep in range(t.pretrain_gae_epochs):
             tot = 0.0
-            for b in tqdm(bs.epoch(True), total=len(bs), desc=f"GAE pretrain {ep + 1}/{t.pretrain_gae_epochs}", leave=False, file=sys.stderr):
+            for b in tqdm(bs.epoch(True), total=len(bs), desc=f"GAE pretrain {ep + 1}/{t.pretrain_gae_epochs}", leave=False, file=sys.stderr, disable=not sys.stderr.isatty()):
                 nodes, pos, _ = model.node_features(b["kp"], b["uv"])
                 loss = chamfer(model.gae.reconstruct(model.gae(nodes, pos)), nodes)
                 opt.zero_grad()
@@ -235,7 +235,7 @@ def pretrain(model: RoboHitchPolicy, s: D.CompactSet, idx: np.ndarray, t: TrainC
         curve = []
         for ep in range(t.pretrain_cae_epochs):
             tot = 0.0
-            for b in tqdm(bs.epoch(True), total=len(bs), desc=f"CAE pretrain {ep + 1}/{t.pretrain_cae_epochs}", leave=False, file=sys.stderr):
+            for b in tqdm(bs.epoch(True), total=len(bs), desc=f"CAE pretrain {ep + 1}/{t.pretrain_cae_epochs}", leave=False, file=sys.stderr, disable=not sys.stderr.isatty()):
                 rec = model.cae.dec(model.cae(b["img"]))
                 loss = F.mse_loss(rec, b["img"])
                 opt.zero_grad()
@@ -319,7 +319,7 @@ def train(exp: Experiment, data_paths: list[Path], out: Path, log=print, compact
     for ep in range(1, t.epochs + 1):
         model.train()
         sums, nb = {}, 0
-        bar = tqdm(bs.epoch(True), total=len(bs), desc=f"{exp.name} epoch {ep}/{t.epochs}", file=sys.stderr, leave=False)
+        bar = tqdm(bs.epoch(True), total=len(bs), desc=f"{exp.name} epoch {ep}/{t.epochs}", file=sys.stderr, leave=False, disable=not sys.stderr.isatty())
         for b in bar:
             loss, parts = losses(model, b, t)
             opt.zero_grad()
