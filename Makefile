@@ -1,7 +1,7 @@
 # The two commands of the README. Both set the project up first (scripts/setup.sh: pinned
 # Python packages in .venv, ONNX Runtime and MuJoCo libraries in .native/), idempotently.
 
-.PHONY: run test setup bench train ablations eval
+.PHONY: run test setup bench train ablations eval fault
 
 ## The main job: the full process set, printing its latency summary.
 run:
@@ -44,3 +44,11 @@ eval:
 	./scripts/setup.sh
 	cargo build --release --locked -p hitch
 	./target/release/hitch eval --trials $(TRIALS) --seed 10001 --out runs/eval/model
+
+## The fault suite: the action source (expert, then inference) SIGKILLed mid-action 20 times
+## each under the launcher's restart policy (CI runs 3 each).
+FAULT_KILLS ?= 20
+fault:
+	./scripts/setup.sh
+	cargo build --locked --workspace --bins
+	HITCH_FAULT_KILLS=$(FAULT_KILLS) IOX2_LOG_LEVEL=Error cargo test --locked -p hitch_tests --test source_restart -- --nocapture --test-threads 1

@@ -5,9 +5,9 @@
 //!   SIGTERM/SIGINT handling.
 //! - [`Bus::publisher`] / [`Bus::subscriber`] open one topic: a pub/sub service carrying exactly one
 //!   [`Message`] type and an event service of the same name. Opening a topic whose existing
-//!   service carries another type (e.g. `RgbdFrameV2` against our `RgbdFrameV1`) fails with
+//!   service carries another type (e.g. `RgbdFrameV2` against our `RgbdFrameV2`) fails with
 //!   [`TopicOpenError::TypeMismatch`] naming both.
-//! - Publishers stamp `seq`, `t_publish_ns`, `source` and `schema_version`; the caller only fills
+//! - Publishers stamp `seq`, `t_publish_ns`, `source`, `schema_version` and `incarnation`; the caller only fills
 //!   the payload and `t_capture_ns`. Samples are overwritten oldest-first when a subscriber lags
 //!   (`enable_safe_overflow`): a publisher never blocks on a slow reader.
 //! - [`Bus::shutdown_requested`] is iceoryx2's termination request, latched.
@@ -193,10 +193,19 @@ impl fmt::Debug for Bus {
     }
 }
 
+static INCARNATION: std::sync::OnceLock<u64> = std::sync::OnceLock::new();
+
+/// This process's incarnation, stamped into every header it publishes: CLOCK_MONOTONIC ns when
+/// it first opened a bus (a restarted process gets a new one; never 0).
+pub fn incarnation() -> u64 {
+    *INCARNATION.get_or_init(|| monotonic_ns().max(1))
+}
+
 impl Bus {
     /// Opens the bus as `node_name`, publishing with `source` in every header.
     pub fn open(cfg: &BusConfig, node_name: &str, source: ProcessId) -> Result<Bus, BusOpenError> {
         let config = iceoryx_config(cfg)?;
+        incarnation();
         std::fs::create_dir_all(&cfg.root_path).map_err(|source| BusOpenError::Directory {
             path: cfg.root_path.display().to_string(),
             source,
@@ -404,6 +413,7 @@ impl<T: Message> Publisher<T> {
         h.seq = seq;
         h.source = self.source;
         h.schema_version = SCHEMA_VERSION;
+        h.incarnation = incarnation();
         h.t_publish_ns = monotonic_ns();
         sample.send().map_err(|_| PublishError::Send { topic: self.topic, detail: "send failed" })?;
         self.seq = seq;
@@ -568,6 +578,7 @@ impl<T: ZeroCopySend + Copy + fmt::Debug + 'static, H: Message + Default> SliceP
             mh.seq = seq;
             mh.source = self.source;
             mh.schema_version = SCHEMA_VERSION;
+            mh.incarnation = incarnation();
             mh.t_publish_ns = monotonic_ns();
         }
         sample.send().map_err(|_| PublishError::Send { topic: self.topic, detail: "send failed" })?;

@@ -1,5 +1,5 @@
 use super::*;
-use shared_types::{services, HeartbeatV1, KeypointSetV1, MsgHeader, RgbdFrameV1, Text64};
+use shared_types::{services, HeartbeatV2, KeypointSetV2, MsgHeader, RgbdFrameV2, Text64};
 use std::time::Instant;
 
 /// Domain first: locals drop in reverse order, so the bus goes before its domain is removed.
@@ -12,8 +12,8 @@ fn bus(tag: &str) -> (testing::TestDomain, Bus) {
 #[test]
 fn publish_stamps_header_and_subscriber_sees_it() {
     let (_domain, bus) = bus("ps");
-    let sub = bus.subscriber::<HeartbeatV1>(services::HEARTBEAT).unwrap();
-    let mut publ = bus.publisher::<HeartbeatV1>(services::HEARTBEAT).unwrap();
+    let sub = bus.subscriber::<HeartbeatV2>(services::HEARTBEAT).unwrap();
+    let mut publ = bus.publisher::<HeartbeatV2>(services::HEARTBEAT).unwrap();
     for i in 0..3u64 {
         let before = monotonic_ns();
         let seq = publ
@@ -31,6 +31,8 @@ fn publish_stamps_header_and_subscriber_sees_it() {
         assert!(h.t_publish_ns >= before);
         assert_eq!(h.source_id(), ProcessId::Tool);
         assert_eq!(h.schema_version, shared_types::SCHEMA_VERSION);
+        assert_eq!(h.incarnation, crate::incarnation(), "every header carries this process's incarnation");
+        assert_ne!(h.incarnation, 0);
         assert_eq!(s.pid, 42);
         assert_eq!(s.detail.as_str(), "hello");
     }
@@ -40,9 +42,9 @@ fn publish_stamps_header_and_subscriber_sees_it() {
 #[test]
 fn slow_subscriber_keeps_newest_and_publisher_never_blocks() {
     let (_domain, bus) = bus("ov");
-    let sub = bus.subscriber::<KeypointSetV1>(services::KEYPOINTS).unwrap();
-    let mut publ = bus.publisher::<KeypointSetV1>(services::KEYPOINTS).unwrap();
-    let n = KeypointSetV1::SUBSCRIBER_BUFFER as u64 * 3;
+    let sub = bus.subscriber::<KeypointSetV2>(services::KEYPOINTS).unwrap();
+    let mut publ = bus.publisher::<KeypointSetV2>(services::KEYPOINTS).unwrap();
+    let n = KeypointSetV2::SUBSCRIBER_BUFFER as u64 * 3;
     for _ in 0..n {
         publ.publish(|m| m.count = 1).unwrap();
     }
@@ -50,15 +52,15 @@ fn slow_subscriber_keeps_newest_and_publisher_never_blocks() {
     while let Some(s) = sub.receive().unwrap() {
         seqs.push(s.header.seq);
     }
-    let want: Vec<u64> = (n - KeypointSetV1::SUBSCRIBER_BUFFER as u64 + 1..=n).collect();
+    let want: Vec<u64> = (n - KeypointSetV2::SUBSCRIBER_BUFFER as u64 + 1..=n).collect();
     assert_eq!(seqs, want);
 }
 
 #[test]
 fn big_frame_round_trips_in_place() {
     let (_domain, bus) = bus("fr");
-    let sub = bus.subscriber::<RgbdFrameV1>(services::CAMERA_RGBD).unwrap();
-    let mut publ = bus.publisher::<RgbdFrameV1>(services::CAMERA_RGBD).unwrap();
+    let sub = bus.subscriber::<RgbdFrameV2>(services::CAMERA_RGBD).unwrap();
+    let mut publ = bus.publisher::<RgbdFrameV2>(services::CAMERA_RGBD).unwrap();
     publ.publish(|f| {
         f.width_px = 640;
         f.rgb[921_599] = 7;
@@ -76,10 +78,10 @@ fn big_frame_round_trips_in_place() {
 fn wait_wakes_on_publish_from_another_thread() {
     let (domain, bus) = bus("wk");
     let cfg = domain.cfg.clone();
-    let sub = bus.subscriber::<HeartbeatV1>(services::HEARTBEAT).unwrap();
+    let sub = bus.subscriber::<HeartbeatV2>(services::HEARTBEAT).unwrap();
     let t = std::thread::spawn(move || {
         let bus2 = Bus::open(&cfg, "test-pub", ProcessId::Tool).unwrap();
-        let mut p = bus2.publisher::<HeartbeatV1>(services::HEARTBEAT).unwrap();
+        let mut p = bus2.publisher::<HeartbeatV2>(services::HEARTBEAT).unwrap();
         std::thread::sleep(Duration::from_millis(100));
         p.publish(|m| m.pid = 9).unwrap();
         std::thread::sleep(Duration::from_millis(200));
@@ -99,13 +101,13 @@ fn wait_wakes_on_publish_from_another_thread() {
 /// A future version of the frame type, as another build of the project would publish it.
 #[repr(C)]
 #[derive(Debug, ZeroCopySend)]
-#[type_name("robohitch.RgbdFrameV2")]
-struct RgbdFrameV2 {
+#[type_name("robohitch.RgbdFrameV3")]
+struct RgbdFrameV3 {
     header: MsgHeader,
     extra: u64,
 }
-unsafe impl Message for RgbdFrameV2 {
-    const TYPE_NAME: &'static str = "robohitch.RgbdFrameV2";
+unsafe impl Message for RgbdFrameV3 {
+    const TYPE_NAME: &'static str = "robohitch.RgbdFrameV3";
     const SUBSCRIBER_BUFFER: usize = 4;
     const MAX_PUBLISHERS: usize = 2;
     fn header(&self) -> &MsgHeader {
@@ -119,11 +121,11 @@ unsafe impl Message for RgbdFrameV2 {
 #[test]
 fn opening_a_topic_with_another_version_names_both() {
     let (_domain, bus) = bus("vm");
-    let _v2 = bus.publisher::<RgbdFrameV2>(services::CAMERA_RGBD).unwrap();
-    let err = bus.subscriber::<RgbdFrameV1>(services::CAMERA_RGBD).unwrap_err();
+    let _v3 = bus.publisher::<RgbdFrameV3>(services::CAMERA_RGBD).unwrap();
+    let err = bus.subscriber::<RgbdFrameV2>(services::CAMERA_RGBD).unwrap_err();
     let msg = err.to_string();
     assert!(matches!(err, TopicOpenError::TypeMismatch { .. }), "{msg}");
-    assert!(msg.contains("robohitch.RgbdFrameV1") && msg.contains("robohitch.RgbdFrameV2"), "{msg}");
+    assert!(msg.contains("robohitch.RgbdFrameV2") && msg.contains("robohitch.RgbdFrameV3"), "{msg}");
     assert!(msg.contains(services::CAMERA_RGBD), "{msg}");
 }
 
@@ -131,8 +133,8 @@ fn opening_a_topic_with_another_version_names_both() {
 fn isolated_configs_do_not_see_each_other() {
     let (_domain, a) = bus("ia");
     let (_domain_b, b) = bus("ib");
-    let sub_b = b.subscriber::<HeartbeatV1>(services::HEARTBEAT).unwrap();
-    let mut pub_a = a.publisher::<HeartbeatV1>(services::HEARTBEAT).unwrap();
+    let sub_b = b.subscriber::<HeartbeatV2>(services::HEARTBEAT).unwrap();
+    let mut pub_a = a.publisher::<HeartbeatV2>(services::HEARTBEAT).unwrap();
     pub_a.publish(|m| m.pid = 1).unwrap();
     assert!(sub_b.receive().unwrap().is_none());
 }
@@ -144,7 +146,7 @@ fn bad_settings_are_clear_errors() {
     let e = Bus::open(&cfg, "x", ProcessId::Tool).unwrap_err().to_string();
     assert!(e.contains("bus.prefix"), "{e}");
     let (_domain, bus) = bus("bn");
-    let e = bus.subscriber::<HeartbeatV1>("").unwrap_err().to_string();
+    let e = bus.subscriber::<HeartbeatV2>("").unwrap_err().to_string();
     assert!(e.contains("invalid topic name"), "{e}");
 }
 
@@ -154,8 +156,8 @@ fn a_finished_domain_leaves_no_files() {
     let cfg = domain.cfg.clone();
     {
         let bus = Bus::open(&cfg, "domain-node", ProcessId::Tool).unwrap();
-        let _sub = bus.subscriber::<HeartbeatV1>(services::HEARTBEAT).unwrap();
-        let mut p = bus.publisher::<HeartbeatV1>(services::HEARTBEAT).unwrap();
+        let _sub = bus.subscriber::<HeartbeatV2>(services::HEARTBEAT).unwrap();
+        let mut p = bus.publisher::<HeartbeatV2>(services::HEARTBEAT).unwrap();
         p.publish(|m| m.pid = 1).unwrap();
         assert_eq!(domain_nodes(&cfg).unwrap(), (1, 0));
         assert!(!domain_files(&cfg).is_empty());
@@ -169,12 +171,12 @@ fn a_finished_domain_leaves_no_files() {
 
 #[test]
 fn slices_round_trip_with_header_and_grow() {
-    use shared_types::{RopeCloudHeaderV1, RopePointV1};
+    use shared_types::{RopeCloudHeaderV2, RopePointV2};
     let (_domain, bus) = bus("sl");
-    let sub = bus.slice_subscriber::<RopePointV1, RopeCloudHeaderV1>(services::ROPE_CLOUD).unwrap();
-    let mut p = bus.slice_publisher::<RopePointV1, RopeCloudHeaderV1>(services::ROPE_CLOUD, 4).unwrap();
+    let sub = bus.slice_subscriber::<RopePointV2, RopeCloudHeaderV2>(services::ROPE_CLOUD).unwrap();
+    let mut p = bus.slice_publisher::<RopePointV2, RopeCloudHeaderV2>(services::ROPE_CLOUD, 4).unwrap();
     for len in [3usize, 100, 5000] {
-        let pts: Vec<RopePointV1> = (0..len).map(|i| RopePointV1 { p_m: [i as f32, 0.5, 1.0] }).collect();
+        let pts: Vec<RopePointV2> = (0..len).map(|i| RopePointV2 { p_m: [i as f32, 0.5, 1.0] }).collect();
         let seq = p
             .publish(&pts, |h| {
                 h.header.t_capture_ns = 77;

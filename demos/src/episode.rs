@@ -18,7 +18,7 @@ use hitch_sim::world::World;
 use hitch_policy::{ActionSpace, Camera};
 use rt_config::{InitialStratum, PerceptionConfig, PolicyConfig, SimConfig};
 use serde::Serialize;
-use shared_types::{KeypointSetV1, KeypointStatus, RgbdFrameV1, IMAGE_HEIGHT_PX, IMAGE_WIDTH_PX};
+use shared_types::{KeypointSetV2, KeypointStatus, RgbdFrameV2, IMAGE_HEIGHT_PX, IMAGE_WIDTH_PX};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 use thiserror::Error;
@@ -99,7 +99,7 @@ impl From<std::io::Error> for EpisodeError {
 }
 
 /// Pixel of a base-frame point in a frame (pinhole; the sim camera has no distortion).
-pub fn project(frame: &RgbdFrameV1, p_base: [f64; 3]) -> Option<[f64; 2]> {
+pub fn project(frame: &RgbdFrameV2, p_base: [f64; 3]) -> Option<[f64; 2]> {
     use hitch_perception::segment::{project, to_camera};
     project(&frame.intrinsics, to_camera(&frame.base_from_camera, p_base))
 }
@@ -229,8 +229,8 @@ fn checker_state(w: &World) -> Option<CheckerState> {
 pub struct Observer {
     renderer: Renderer,
     scene: Scene,
-    frame: Box<RgbdFrameV1>,
-    keypoints: Box<KeypointSetV1>,
+    frame: Box<RgbdFrameV2>,
+    keypoints: Box<KeypointSetV2>,
     estimator: RopeEstimator,
     noise: DepthNoise,
     frames: u64,
@@ -242,8 +242,8 @@ impl Observer {
             renderer: Renderer::new(IMAGE_WIDTH_PX, IMAGE_HEIGHT_PX, 1).map_err(EpisodeError::Camera)?,
             scene: Scene::new([25, 25, 28], nalgebra::Vector3::new(0.3, -0.2, 1.0), 0.35),
             // SAFETY: both are plain-data message types for which all-zero bytes are valid.
-            frame: unsafe { Box::<RgbdFrameV1>::new_zeroed().assume_init() },
-            keypoints: unsafe { Box::<KeypointSetV1>::new_zeroed().assume_init() },
+            frame: unsafe { Box::<RgbdFrameV2>::new_zeroed().assume_init() },
+            keypoints: unsafe { Box::<KeypointSetV2>::new_zeroed().assume_init() },
             estimator: RopeEstimator::new(p),
             noise: DepthNoise::l515(),
             frames: 0,
@@ -783,7 +783,7 @@ mod tests {
 
     #[test]
     fn a_point_on_the_optical_axis_projects_to_the_principal_point() {
-        let mut f: Box<RgbdFrameV1> = unsafe { Box::new_zeroed().assume_init() };
+        let mut f: Box<RgbdFrameV2> = unsafe { Box::new_zeroed().assume_init() };
         f.intrinsics = hitch_sim::wrist_camera::intrinsics();
         // Camera 0.6 m above (0.7, 0, 0) looking down: camera z = −base z, x = base x.
         f.base_from_camera.rotation = [[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]];

@@ -12,7 +12,7 @@ use hitch_checker::{check_diagram, CheckParams, DiagramReport, Pole};
 use rt_config::rng::SplitMix64;
 use std::f64::consts::{FRAC_PI_2, PI, TAU};
 #[cfg(test)]
-use shared_types::SimGroundTruthV1;
+use shared_types::SimGroundTruthV2;
 
 /// What the expert knows of the cell (ground truth; never the policy's input).
 #[derive(Debug, Clone)]
@@ -795,7 +795,7 @@ impl Expert {
 impl RopeView {
     /// The view from the simulated cell's ground-truth message. The exit direction is that of
     /// the rope's first segment, which sits radially in the hole.
-    pub fn from_ground_truth(gt: &shared_types::SimGroundTruthV1) -> Option<RopeView> {
+    pub fn from_ground_truth(gt: &shared_types::SimGroundTruthV2) -> Option<RopeView> {
         let n = (gt.centreline_count as usize).min(shared_types::SIM_CENTRELINE_CAP);
         if n < 3 {
             return None;
@@ -1201,7 +1201,7 @@ mod tests {
 
     #[test]
     fn the_view_from_ground_truth_takes_the_exit_from_the_first_segment() {
-        let mut gt: SimGroundTruthV1 = unsafe { std::mem::zeroed() };
+        let mut gt: SimGroundTruthV2 = unsafe { std::mem::zeroed() };
         let v = view();
         for (i, p) in v.centreline_m.iter().enumerate() {
             gt.centreline_m[i] = [p[0] as f32, p[1] as f32, p[2] as f32];

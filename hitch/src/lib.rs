@@ -6,7 +6,7 @@ pub mod policy_cli;
 use anyhow::{bail, Context as _};
 use hitch_bus::{shutdown_requested, Bus};
 use rt_config::Config;
-use shared_types::{services, HealthState, HeartbeatV1, ProcessId, RgbdFrameV1};
+use shared_types::{services, HealthState, HeartbeatV2, ProcessId, RgbdFrameV2};
 use std::collections::BTreeMap;
 use std::path::Path;
 use std::time::{Duration, Instant};
@@ -23,7 +23,7 @@ pub fn latency_report(run_dir: &Path) -> anyhow::Result<String> {
 /// `hitch status`: listens to the heartbeats of the process set named by `config`.
 pub fn status(config: &Config) -> anyhow::Result<(String, bool)> {
     let bus = Bus::open(&config.bus, &format!("hitch-status-{}", std::process::id()), ProcessId::Tool)?;
-    let sub = bus.subscriber::<HeartbeatV1>(services::HEARTBEAT)?;
+    let sub = bus.subscriber::<HeartbeatV2>(services::HEARTBEAT)?;
     let listen = Duration::from_millis((config.run.heartbeat_period_ms * 3).max(500));
     let start = Instant::now();
     let mut seen: BTreeMap<ProcessId, (HealthState, String, u32, u64, u64, u64)> = BTreeMap::new();
@@ -86,7 +86,7 @@ pub fn status(config: &Config) -> anyhow::Result<(String, bool)> {
 /// `hitch record` from the bus: writes `frames` frames of `robohitch/camera/rgbd` to `out`.
 pub fn record_from_bus(config: &Config, out: &Path, frames: usize, timeout: Duration) -> anyhow::Result<usize> {
     let bus = Bus::open(&config.bus, &format!("hitch-record-{}", std::process::id()), ProcessId::Tool)?;
-    let sub = bus.subscriber::<RgbdFrameV1>(services::CAMERA_RGBD)?;
+    let sub = bus.subscriber::<RgbdFrameV2>(services::CAMERA_RGBD)?;
     let mut writer = hitch_capture::recording::Writer::create(out, "camera", 0)?;
     let start = Instant::now();
     let mut n = 0;

@@ -11,7 +11,7 @@ use hitch_bus::{Bus, Publisher};
 use hitch_telemetry::StageHistograms;
 use rt_config::clock::monotonic_ns;
 use rt_config::{Config, RtConfig};
-use shared_types::{services, HealthState, HeartbeatV1, ProcessId, Text64};
+use shared_types::{services, HealthState, HeartbeatV2, ProcessId, Text64};
 use std::path::PathBuf;
 use std::process::ExitCode;
 
@@ -100,7 +100,7 @@ impl Every {
 
 /// A process's heartbeat: state, detail and counters, published every period.
 pub struct Heartbeat {
-    publisher: Publisher<HeartbeatV1>,
+    publisher: Publisher<HeartbeatV2>,
     every: Every,
     pub state: HealthState,
     pub detail: Text64,
@@ -113,7 +113,7 @@ pub struct Heartbeat {
 impl Heartbeat {
     pub fn new(bus: &Bus, period_ns: u64) -> anyhow::Result<Heartbeat> {
         Ok(Heartbeat {
-            publisher: bus.publisher::<HeartbeatV1>(services::HEARTBEAT)?,
+            publisher: bus.publisher::<HeartbeatV2>(services::HEARTBEAT)?,
             every: Every::new(period_ns),
             state: HealthState::Starting,
             detail: Text64::default(),

@@ -6,7 +6,7 @@
 //!
 //! Conventions
 //! - Every message starts with [`MsgHeader`]: `seq`, `t_capture_ns` (time of validity: when the
-//!   camera exposed the frame the message derives from), `t_publish_ns`, `source`, `schema_version`.
+//!   camera exposed the frame the message derives from), `t_publish_ns`, `source`, `schema_version`, `incarnation`.
 //!   All times are CLOCK_MONOTONIC nanoseconds of the robot PC.
 //! - Every type is plain old data: integers, floats and arrays only. Enumerations travel as `u32`
 //!   codes with a Rust `enum` next to them; booleans travel as `u32` 0/1. An all-zero message is
@@ -24,7 +24,7 @@ mod text;
 pub use text::Text64;
 
 /// Schema version carried in every header; bump together with the `V<n>` type names.
-pub const SCHEMA_VERSION: u32 = 1;
+pub const SCHEMA_VERSION: u32 = 2;
 
 /// Image geometry of every RGB-D frame on the bus (the paper's 640×480).
 pub const IMAGE_WIDTH_PX: usize = 640;
@@ -101,6 +101,11 @@ pub struct MsgHeader {
     pub source: u32,
     /// [`SCHEMA_VERSION`] the publisher was built with.
     pub schema_version: u32,
+    /// The publishing process's incarnation: CLOCK_MONOTONIC ns when it opened the bus. A
+    /// restarted process publishes under the same `source` with a new incarnation, so a reader
+    /// can tell a sender's successor from the sender (the servo stops an action whose sender
+    /// was replaced).
+    pub incarnation: u64,
 }
 
 impl MsgHeader {
@@ -228,8 +233,8 @@ impl CameraIntrinsics {
 /// RGB and depth are registered to the same 640×480 pinhole camera.
 #[repr(C)]
 #[derive(Clone, ZeroCopySend)]
-#[type_name("robohitch.RgbdFrameV1")]
-pub struct RgbdFrameV1 {
+#[type_name("robohitch.RgbdFrameV2")]
+pub struct RgbdFrameV2 {
     pub header: MsgHeader,
     /// The device's own timestamp (or the recorded capture time when replaying), ns.
     pub t_device_ns: u64,
@@ -247,9 +252,9 @@ pub struct RgbdFrameV1 {
     /// Row-major depth counts, `IMAGE_HEIGHT_PX × IMAGE_WIDTH_PX`.
     pub depth: [u16; IMAGE_PIXELS],
 }
-impl_message!(RgbdFrameV1, "robohitch.RgbdFrameV1", buffer = 4, publishers = 2);
+impl_message!(RgbdFrameV2, "robohitch.RgbdFrameV2", buffer = 4, publishers = 2);
 
-impl RgbdFrameV1 {
+impl RgbdFrameV2 {
     pub const FLAG_POSE_VALID: u32 = 1;
 
     pub fn pose_valid(&self) -> bool {
@@ -257,10 +262,10 @@ impl RgbdFrameV1 {
     }
 }
 
-impl fmt::Debug for RgbdFrameV1 {
+impl fmt::Debug for RgbdFrameV2 {
     // The pixel arrays are 1.5 MB: print the metadata only.
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.debug_struct("RgbdFrameV1")
+        f.debug_struct("RgbdFrameV2")
             .field("header", &self.header)
             .field("t_device_ns", &self.t_device_ns)
             .field("width_px", &self.width_px)
@@ -274,11 +279,11 @@ impl fmt::Debug for RgbdFrameV1 {
 }
 
 /// User header of the rope-cloud slice topic `robohitch/perception/rope_cloud`
-/// (payload: `[RopePointV1]`, base frame).
+/// (payload: `[RopePointV2]`, base frame).
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Default, ZeroCopySend)]
-#[type_name("robohitch.RopeCloudHeaderV1")]
-pub struct RopeCloudHeaderV1 {
+#[type_name("robohitch.RopeCloudHeaderV2")]
+pub struct RopeCloudHeaderV2 {
     pub header: MsgHeader,
     pub frame_seq: u64,
     pub point_count: u32,
@@ -286,29 +291,29 @@ pub struct RopeCloudHeaderV1 {
     pub frame_id: u32,
 }
 
-impl_message!(RopeCloudHeaderV1, "robohitch.RopeCloudHeaderV1", buffer = 4, publishers = 2);
+impl_message!(RopeCloudHeaderV2, "robohitch.RopeCloudHeaderV2", buffer = 4, publishers = 2);
 
-impl RopePointV1 {
+impl RopePointV2 {
     /// Views xyz triples as rope points without copying (same layout: `#[repr(C)]` over `[f32; 3]`).
-    pub fn from_xyz_slice(xyz: &[[f32; 3]]) -> &[RopePointV1] {
+    pub fn from_xyz_slice(xyz: &[[f32; 3]]) -> &[RopePointV2] {
         const _: () = assert!(
-            core::mem::size_of::<RopePointV1>() == core::mem::size_of::<[f32; 3]>()
-                && core::mem::align_of::<RopePointV1>() == core::mem::align_of::<[f32; 3]>()
+            core::mem::size_of::<RopePointV2>() == core::mem::size_of::<[f32; 3]>()
+                && core::mem::align_of::<RopePointV2>() == core::mem::align_of::<[f32; 3]>()
         );
         // SAFETY: identical size and alignment, every bit pattern valid for both.
-        unsafe { core::slice::from_raw_parts(xyz.as_ptr() as *const RopePointV1, xyz.len()) }
+        unsafe { core::slice::from_raw_parts(xyz.as_ptr() as *const RopePointV2, xyz.len()) }
     }
 }
 
 /// One rope point of the rope-cloud slice.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("robohitch.RopePointV1")]
-pub struct RopePointV1 {
+#[type_name("robohitch.RopePointV2")]
+pub struct RopePointV2 {
     pub p_m: [f32; 3],
 }
 
-/// Why a keypoint set is (in)valid. Travels as `u32` in [`KeypointSetV1::status`].
+/// Why a keypoint set is (in)valid. Travels as `u32` in [`KeypointSetV2::status`].
 #[repr(u32)]
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum KeypointStatus {
@@ -359,8 +364,8 @@ impl KeypointStatus {
 /// Topic `robohitch/perception/keypoints`: the disordered rope keypoint set of one frame.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, ZeroCopySend)]
-#[type_name("robohitch.KeypointSetV1")]
-pub struct KeypointSetV1 {
+#[type_name("robohitch.KeypointSetV2")]
+pub struct KeypointSetV2 {
     /// `t_capture_ns` is the frame's capture time.
     pub header: MsgHeader,
     /// `seq` of the RGB-D frame these keypoints were computed from.
@@ -385,15 +390,15 @@ pub struct KeypointSetV1 {
     pub base_from_camera: Pose,
     pub detail: Text64,
 }
-impl_message!(KeypointSetV1, "robohitch.KeypointSetV1", buffer = 8, publishers = 2);
+impl_message!(KeypointSetV2, "robohitch.KeypointSetV2", buffer = 8, publishers = 2);
 
-impl KeypointSetV1 {
+impl KeypointSetV2 {
     pub fn status_code(&self) -> KeypointStatus {
         KeypointStatus::from_u32(self.status)
     }
 }
 
-/// Validity of an action. Travels as `u32` in [`ActionV1::status`].
+/// Validity of an action. Travels as `u32` in [`ActionV2::status`].
 #[repr(u32)]
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum ActionStatus {
@@ -428,12 +433,12 @@ impl ActionStatus {
 
 /// Topic `robohitch/policy/action`: one pick–rotate–place action (or the reason there is none).
 ///
-/// Inference answers every keypoint set with exactly one `ActionV1`; only `status == Valid` ones
+/// Inference answers every keypoint set with exactly one `ActionV2`; only `status == Valid` ones
 /// are executable.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, ZeroCopySend)]
-#[type_name("robohitch.ActionV1")]
-pub struct ActionV1 {
+#[type_name("robohitch.ActionV2")]
+pub struct ActionV2 {
     /// `seq` is the action seq; `t_capture_ns` is the observation frame's capture time.
     pub header: MsgHeader,
     /// Observation the action was computed from.
@@ -456,9 +461,9 @@ pub struct ActionV1 {
     pub place_confidence: f32,
     pub detail: Text64,
 }
-impl_message!(ActionV1, "robohitch.ActionV1", buffer = 8, publishers = 2);
+impl_message!(ActionV2, "robohitch.ActionV2", buffer = 8, publishers = 2);
 
-impl ActionV1 {
+impl ActionV2 {
     pub fn status_code(&self) -> ActionStatus {
         ActionStatus::from_u32(self.status)
     }
@@ -467,8 +472,8 @@ impl ActionV1 {
 /// Topic `robohitch/servo/robot_state`: controller state as the servo last read it over RTDE.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, ZeroCopySend)]
-#[type_name("robohitch.RobotStateV1")]
-pub struct RobotStateV1 {
+#[type_name("robohitch.RobotStateV2")]
+pub struct RobotStateV2 {
     /// `t_capture_ns`: when the state packet was received.
     pub header: MsgHeader,
     /// Controller timestamp (RTDE `timestamp`), s.
@@ -488,17 +493,17 @@ pub struct RobotStateV1 {
     pub gripper_width_m: f32,
     pub _reserved: u32,
 }
-impl_message!(RobotStateV1, "robohitch.RobotStateV1", buffer = 16, publishers = 1);
+impl_message!(RobotStateV2, "robohitch.RobotStateV2", buffer = 16, publishers = 1);
 
-/// Most centreline points a [`SimGroundTruthV1`] carries (rope segments + 1).
+/// Most centreline points a [`SimGroundTruthV2`] carries (rope segments + 1).
 pub const SIM_CENTRELINE_CAP: usize = 256;
 
 /// Topic `robohitch/sim/ground_truth`: what the simulated cell knows and a real cell does not
 /// (for the hitch checker, the expert, tests and evaluation). Never an input of the policy path.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, ZeroCopySend)]
-#[type_name("robohitch.SimGroundTruthV1")]
-pub struct SimGroundTruthV1 {
+#[type_name("robohitch.SimGroundTruthV2")]
+pub struct SimGroundTruthV2 {
     /// `t_capture_ns`: wall time of the physics step this describes.
     pub header: MsgHeader,
     /// Sim time, s (advances 2 ms per controller cycle).
@@ -524,7 +529,7 @@ pub struct SimGroundTruthV1 {
     pub min_segment_distance_m: f32,
     pub protective_stop: u32,
 }
-impl_message!(SimGroundTruthV1, "robohitch.SimGroundTruthV1", buffer = 8, publishers = 1);
+impl_message!(SimGroundTruthV2, "robohitch.SimGroundTruthV2", buffer = 8, publishers = 1);
 
 /// Phase of the servo's action execution. Travels as `u32`.
 #[repr(u32)]
@@ -613,10 +618,13 @@ pub enum ExecReason {
     Shutdown = 11,
     Busy = 12,
     ObservationBeforeSettle = 13,
+    /// A heartbeat from another incarnation of the running action's source: its sender died
+    /// and was restarted; stopped as on a heartbeat timeout.
+    SourceRestarted = 14,
 }
 
 impl ExecReason {
-    const ALL: [ExecReason; 14] = [
+    const ALL: [ExecReason; 15] = [
         ExecReason::None,
         ExecReason::NoRobot,
         ExecReason::ActionNotValid,
@@ -631,6 +639,7 @@ impl ExecReason {
         ExecReason::Shutdown,
         ExecReason::Busy,
         ExecReason::ObservationBeforeSettle,
+        ExecReason::SourceRestarted,
     ];
     pub fn from_u32(v: u32) -> ExecReason {
         Self::ALL.get(v as usize).copied().unwrap_or(ExecReason::None)
@@ -640,8 +649,8 @@ impl ExecReason {
 /// Topic `robohitch/servo/exec_status`: what the servo is doing and what it did with each action.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, ZeroCopySend)]
-#[type_name("robohitch.ExecutionStatusV1")]
-pub struct ExecutionStatusV1 {
+#[type_name("robohitch.ExecutionStatusV2")]
+pub struct ExecutionStatusV2 {
     /// `t_capture_ns`: capture time of the observation behind `action_seq` (0 if none).
     pub header: MsgHeader,
     /// The action this status is about (0 = none yet).
@@ -662,9 +671,9 @@ pub struct ExecutionStatusV1 {
     pub settled: u32,
     pub detail: Text64,
 }
-impl_message!(ExecutionStatusV1, "robohitch.ExecutionStatusV1", buffer = 16, publishers = 1);
+impl_message!(ExecutionStatusV2, "robohitch.ExecutionStatusV2", buffer = 16, publishers = 1);
 
-/// Health of a process. Travels as `u32` in [`HeartbeatV1::state`].
+/// Health of a process. Travels as `u32` in [`HeartbeatV2::state`].
 #[repr(u32)]
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum HealthState {
@@ -712,8 +721,8 @@ impl HealthState {
 /// Topic `robohitch/health/heartbeat`: every process publishes one at `heartbeat_period_ms`.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, ZeroCopySend)]
-#[type_name("robohitch.HeartbeatV1")]
-pub struct HeartbeatV1 {
+#[type_name("robohitch.HeartbeatV2")]
+pub struct HeartbeatV2 {
     /// `t_capture_ns` = `t_publish_ns` (a heartbeat is its own observation).
     pub header: MsgHeader,
     pub pid: u32,
@@ -726,7 +735,7 @@ pub struct HeartbeatV1 {
     pub last_input_seq: u64,
     pub detail: Text64,
 }
-impl_message!(HeartbeatV1, "robohitch.HeartbeatV1", buffer = 32, publishers = 16);
+impl_message!(HeartbeatV2, "robohitch.HeartbeatV2", buffer = 32, publishers = 16);
 
 #[cfg(test)]
 mod tests {
@@ -739,28 +748,28 @@ mod tests {
 
     #[test]
     fn trait_names_match_iceoryx2_type_names() {
-        assert_eq!(type_name_of::<RgbdFrameV1>(), RgbdFrameV1::TYPE_NAME);
-        assert_eq!(type_name_of::<KeypointSetV1>(), KeypointSetV1::TYPE_NAME);
-        assert_eq!(type_name_of::<ActionV1>(), ActionV1::TYPE_NAME);
-        assert_eq!(type_name_of::<RobotStateV1>(), RobotStateV1::TYPE_NAME);
-        assert_eq!(type_name_of::<ExecutionStatusV1>(), ExecutionStatusV1::TYPE_NAME);
-        assert_eq!(type_name_of::<HeartbeatV1>(), HeartbeatV1::TYPE_NAME);
-        assert_eq!(type_name_of::<SimGroundTruthV1>(), SimGroundTruthV1::TYPE_NAME);
+        assert_eq!(type_name_of::<RgbdFrameV2>(), RgbdFrameV2::TYPE_NAME);
+        assert_eq!(type_name_of::<KeypointSetV2>(), KeypointSetV2::TYPE_NAME);
+        assert_eq!(type_name_of::<ActionV2>(), ActionV2::TYPE_NAME);
+        assert_eq!(type_name_of::<RobotStateV2>(), RobotStateV2::TYPE_NAME);
+        assert_eq!(type_name_of::<ExecutionStatusV2>(), ExecutionStatusV2::TYPE_NAME);
+        assert_eq!(type_name_of::<HeartbeatV2>(), HeartbeatV2::TYPE_NAME);
+        assert_eq!(type_name_of::<SimGroundTruthV2>(), SimGroundTruthV2::TYPE_NAME);
     }
 
     #[test]
     fn header_is_first_field() {
         // The bus stamps headers through `Message::header_mut`; external readers (recordings,
         // Python tools) rely on the header sitting at offset 0.
-        assert_eq!(core::mem::offset_of!(RgbdFrameV1, header), 0);
-        assert_eq!(core::mem::offset_of!(KeypointSetV1, header), 0);
-        assert_eq!(core::mem::offset_of!(ActionV1, header), 0);
-        assert_eq!(core::mem::size_of::<MsgHeader>(), 32);
+        assert_eq!(core::mem::offset_of!(RgbdFrameV2, header), 0);
+        assert_eq!(core::mem::offset_of!(KeypointSetV2, header), 0);
+        assert_eq!(core::mem::offset_of!(ActionV2, header), 0);
+        assert_eq!(core::mem::size_of::<MsgHeader>(), 40);
     }
 
     #[test]
     fn frame_holds_full_resolution_rgb_and_depth() {
-        let size = core::mem::size_of::<RgbdFrameV1>();
+        let size = core::mem::size_of::<RgbdFrameV2>();
         assert!(size >= IMAGE_PIXELS * 5, "frame is {size} bytes");
         assert!(size < IMAGE_PIXELS * 5 + 1024);
     }
@@ -801,7 +810,7 @@ pub struct FrameMeta {
     pub base_from_camera: Pose,
 }
 
-/// Pixel buffers of the wrong size for [`RgbdFrameV1::write_into`].
+/// Pixel buffers of the wrong size for [`RgbdFrameV2::write_into`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct FrameSizeError {
     pub rgb_len: usize,
@@ -823,12 +832,12 @@ impl fmt::Display for FrameSizeError {
 
 impl std::error::Error for FrameSizeError {}
 
-impl RgbdFrameV1 {
+impl RgbdFrameV2 {
     /// Initialises every field of an uninitialised frame in place (no 1.5 MB temporary, no
     /// zeroing pass): the header (seq and publish time are stamped by the bus), the metadata and
     /// both pixel buffers.
     pub fn write_into(
-        dst: &mut core::mem::MaybeUninit<RgbdFrameV1>,
+        dst: &mut core::mem::MaybeUninit<RgbdFrameV2>,
         meta: &FrameMeta,
         rgb: &[u8],
         depth: &[u16],
@@ -846,6 +855,7 @@ impl RgbdFrameV1 {
                 t_publish_ns: 0,
                 source: 0,
                 schema_version: SCHEMA_VERSION,
+                incarnation: 0,
             });
             core::ptr::addr_of_mut!((*p).t_device_ns).write(meta.t_device_ns);
             core::ptr::addr_of_mut!((*p).width_px).write(IMAGE_WIDTH_PX as u32);

@@ -21,7 +21,7 @@ use hitch_runtime::Context;
 use rt_config::clock::monotonic_ns;
 use rt_config::timer::PeriodicTimer;
 use rt_config::SimConfig;
-use shared_types::{services, HealthState, SimGroundTruthV1, SIM_CENTRELINE_CAP};
+use shared_types::{services, HealthState, SimGroundTruthV2, SIM_CENTRELINE_CAP};
 use ur_kinematics::UrModel;
 
 pub const CYCLE_NS: u64 = 2_000_000;
@@ -58,7 +58,7 @@ pub fn server_config(sim: &SimConfig) -> anyhow::Result<ServerConfig> {
 pub const GROUND_TRUTH_EVERY_CYCLES: u64 = 10;
 
 fn publish_ground_truth(
-    p: &mut hitch_bus::Publisher<SimGroundTruthV1>,
+    p: &mut hitch_bus::Publisher<SimGroundTruthV2>,
     w: &world::World,
     ctl: &Controller,
     seed: u64,
@@ -131,7 +131,7 @@ pub fn run(ctx: &mut Context) -> anyhow::Result<()> {
     let camera_every = if sim.camera_rate_hz > 0.0 { ((1.0 / sim.camera_rate_hz) / 0.002).round().max(1.0) as u64 } else { u64::MAX };
     let h_scene = ctx.hist.stage("camera_scene")?;
     let mut frames: u64 = 0;
-    let mut gt_pub = ctx.bus.publisher::<SimGroundTruthV1>(services::SIM_GROUND_TRUTH)?;
+    let mut gt_pub = ctx.bus.publisher::<SimGroundTruthV2>(services::SIM_GROUND_TRUTH)?;
     let mut centreline: Vec<[f64; 3]> = Vec::with_capacity(SIM_CENTRELINE_CAP);
     let mut cycle: u64 = 0;
     // `realtime_factor` < 1: each 2 ms cycle takes longer on the wall clock.

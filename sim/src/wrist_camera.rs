@@ -8,7 +8,7 @@ use crate::world::World;
 use crossbeam_channel::{bounded, Receiver, Sender, TrySendError};
 use nalgebra::{Isometry3, Point3, Translation3, Vector3};
 use rt_config::{Background, BusConfig};
-use shared_types::{services, CameraIntrinsics, Pose, RgbdFrameV1, IMAGE_HEIGHT_PX, IMAGE_WIDTH_PX};
+use shared_types::{services, CameraIntrinsics, Pose, RgbdFrameV2, IMAGE_HEIGHT_PX, IMAGE_WIDTH_PX};
 use std::thread::JoinHandle;
 use ur_kinematics::UrModel;
 
@@ -125,7 +125,7 @@ impl CameraThread {
         }
         let handle = std::thread::Builder::new().name("sim-camera".into()).spawn(move || -> anyhow::Result<()> {
             let bus = hitch_bus::Bus::open(&bus_cfg, &format!("sim-camera-{}", std::process::id()), shared_types::ProcessId::Sim)?;
-            let mut publisher = bus.publisher::<RgbdFrameV1>(services::SIM_CAMERA_RGBD)?;
+            let mut publisher = bus.publisher::<RgbdFrameV2>(services::SIM_CAMERA_RGBD)?;
             let mut renderer = Renderer::new(IMAGE_WIDTH_PX, IMAGE_HEIGHT_PX, 1)?;
             while let Ok(job) = jobs_rx.recv() {
                 let mut setup = CameraSetup::l515_640x480(job.base_from_camera);
@@ -137,7 +137,7 @@ impl CameraThread {
                     m.width_px = IMAGE_WIDTH_PX as u32;
                     m.height_px = IMAGE_HEIGHT_PX as u32;
                     m.depth_unit_m = setup.depth_unit_m as f32;
-                    m.flags = RgbdFrameV1::FLAG_POSE_VALID;
+                    m.flags = RgbdFrameV2::FLAG_POSE_VALID;
                     m.intrinsics = setup.intrinsics;
                     m.base_from_camera = pose_of(&job.base_from_camera);
                     result = renderer.render(&job.scene, &setup, &noise, seed ^ job.frame_index, &mut m.rgb, &mut m.depth, None).map(|_| ());
@@ -209,7 +209,7 @@ pub fn render_into(
     noise: &DepthNoise,
     seed: u64,
     frame_index: u64,
-    m: &mut RgbdFrameV1,
+    m: &mut RgbdFrameV2,
 ) -> Result<(), crate::camera::CameraError> {
     build_scene(scene, w, model, q, gripper_closed, background);
     let base = base_from_camera(model, q);
@@ -220,7 +220,7 @@ pub fn render_into(
     m.width_px = IMAGE_WIDTH_PX as u32;
     m.height_px = IMAGE_HEIGHT_PX as u32;
     m.depth_unit_m = setup.depth_unit_m as f32;
-    m.flags = RgbdFrameV1::FLAG_POSE_VALID;
+    m.flags = RgbdFrameV2::FLAG_POSE_VALID;
     m.intrinsics = setup.intrinsics;
     m.base_from_camera = pose_of(&base);
     renderer.render(scene, &setup, noise, seed ^ frame_index, &mut m.rgb, &mut m.depth, None).map(|_| ())

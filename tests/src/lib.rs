@@ -150,10 +150,10 @@ impl Drop for Guard {
 
 /// Appends what the sim's ground-truth and the servo's status topics hold now.
 pub fn drain(
-    gt: &hitch_bus::Subscriber<shared_types::SimGroundTruthV1>,
-    st: &hitch_bus::Subscriber<shared_types::ExecutionStatusV1>,
-    truth: &mut Vec<shared_types::SimGroundTruthV1>,
-    statuses: &mut Vec<shared_types::ExecutionStatusV1>,
+    gt: &hitch_bus::Subscriber<shared_types::SimGroundTruthV2>,
+    st: &hitch_bus::Subscriber<shared_types::ExecutionStatusV2>,
+    truth: &mut Vec<shared_types::SimGroundTruthV2>,
+    statuses: &mut Vec<shared_types::ExecutionStatusV2>,
 ) {
     while let Some(g) = gt.receive().expect("ground truth") {
         truth.push(*g);
@@ -166,10 +166,10 @@ pub fn drain(
 /// Drains until the servo has reported settled (connected, at its observation pose) and ground
 /// truth has come; fails with the set's logs after `limit`.
 pub fn wait_settled(
-    gt: &hitch_bus::Subscriber<shared_types::SimGroundTruthV1>,
-    st: &hitch_bus::Subscriber<shared_types::ExecutionStatusV1>,
-    truth: &mut Vec<shared_types::SimGroundTruthV1>,
-    statuses: &mut Vec<shared_types::ExecutionStatusV1>,
+    gt: &hitch_bus::Subscriber<shared_types::SimGroundTruthV2>,
+    st: &hitch_bus::Subscriber<shared_types::ExecutionStatusV2>,
+    truth: &mut Vec<shared_types::SimGroundTruthV2>,
+    statuses: &mut Vec<shared_types::ExecutionStatusV2>,
     limit: Duration,
     run_dir: &Path,
 ) {
@@ -182,7 +182,7 @@ pub fn wait_settled(
 }
 
 /// A rope point 70 % along the centreline and a place point 8 cm further from the pole.
-pub fn pick_place(g: &shared_types::SimGroundTruthV1) -> ([f32; 3], [f32; 3]) {
+pub fn pick_place(g: &shared_types::SimGroundTruthV2) -> ([f32; 3], [f32; 3]) {
     let k = g.centreline_count as usize * 7 / 10;
     let (a, b) = (g.centreline_m[k], g.centreline_m[k + 1]);
     let pick = [(a[0] + b[0]) / 2.0, (a[1] + b[1]) / 2.0, (a[2] + b[2]) / 2.0];

@@ -7,8 +7,8 @@ use hitch_bus::testing::TestDomain;
 use hitch_bus::Bus;
 use hitch_tests::{bin, launch, logs, terminate, write_config};
 use shared_types::{
-    services, ActionStatus, ActionV1, ExecOutcome, ExecReason, ExecutionStatusV1, HeartbeatV1, KeypointSetV1,
-    KeypointStatus, ProcessId, RgbdFrameV1, RopeCloudHeaderV1, RopePointV1,
+    services, ActionStatus, ActionV2, ExecOutcome, ExecReason, ExecutionStatusV2, HeartbeatV2, KeypointSetV2,
+    KeypointStatus, ProcessId, RgbdFrameV2, RopeCloudHeaderV2, RopePointV2,
 };
 use std::collections::{BTreeMap, BTreeSet};
 use std::process::Command;
@@ -25,12 +25,12 @@ fn recorded_sequence_flows_through_every_process_and_shuts_down_cleanly() {
 
     // The tap subscribes before the set starts, so it sees every message from the first one.
     let tap = Bus::open(&domain.cfg, "e2e-tap", ProcessId::Tool).unwrap();
-    let frames_sub = tap.subscriber::<RgbdFrameV1>(services::CAMERA_RGBD).unwrap();
-    let kp_sub = tap.subscriber::<KeypointSetV1>(services::KEYPOINTS).unwrap();
-    let act_sub = tap.subscriber::<ActionV1>(services::ACTION).unwrap();
-    let exec_sub = tap.subscriber::<ExecutionStatusV1>(services::EXEC_STATUS).unwrap();
-    let hb_sub = tap.subscriber::<HeartbeatV1>(services::HEARTBEAT).unwrap();
-    let cloud_sub = tap.slice_subscriber::<RopePointV1, RopeCloudHeaderV1>(services::ROPE_CLOUD).unwrap();
+    let frames_sub = tap.subscriber::<RgbdFrameV2>(services::CAMERA_RGBD).unwrap();
+    let kp_sub = tap.subscriber::<KeypointSetV2>(services::KEYPOINTS).unwrap();
+    let act_sub = tap.subscriber::<ActionV2>(services::ACTION).unwrap();
+    let exec_sub = tap.subscriber::<ExecutionStatusV2>(services::EXEC_STATUS).unwrap();
+    let hb_sub = tap.subscriber::<HeartbeatV2>(services::HEARTBEAT).unwrap();
+    let cloud_sub = tap.slice_subscriber::<RopePointV2, RopeCloudHeaderV2>(services::ROPE_CLOUD).unwrap();
 
     let mut up = launch(&config, &run_dir);
     let mut clouds: BTreeMap<u64, (u64, u32)> = BTreeMap::new(); // frame seq → (t_capture, points)
@@ -178,8 +178,8 @@ fn a_killed_process_is_restarted_by_the_policy_and_the_flow_resumes() {
     let config = write_config(tmp.path(), &domain.cfg, &rec, 20.0, "");
     let run_dir = tmp.path().join("run");
     let tap = Bus::open(&domain.cfg, "rst-tap", ProcessId::Tool).unwrap();
-    let hb = tap.subscriber::<HeartbeatV1>(services::HEARTBEAT).unwrap();
-    let kp = tap.subscriber::<KeypointSetV1>(services::KEYPOINTS).unwrap();
+    let hb = tap.subscriber::<HeartbeatV2>(services::HEARTBEAT).unwrap();
+    let kp = tap.subscriber::<KeypointSetV2>(services::KEYPOINTS).unwrap();
     let mut up = launch(&config, &run_dir);
 
     let perception_pid = |deadline: Duration, not: u32| -> Option<u32> {

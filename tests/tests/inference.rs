@@ -17,7 +17,7 @@ use hitch_bus::Bus;
 use hitch_npy::npz::read_member;
 use hitch_tests::{bin, config_header};
 use rt_config::clock::monotonic_ns;
-use shared_types::{services, ActionStatus, ActionV1, ExecOutcome, ExecutionStatusV1, FrameMeta, HealthState, HeartbeatV1, KeypointSetV1, KeypointStatus, ProcessId, RgbdFrameV1};
+use shared_types::{services, ActionStatus, ActionV2, ExecOutcome, ExecutionStatusV2, FrameMeta, HealthState, HeartbeatV2, KeypointSetV2, KeypointStatus, ProcessId, RgbdFrameV2};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
@@ -76,11 +76,11 @@ fn obs() -> Obs {
 
 /// Stands in for capture, perception and the servo on the bus.
 struct Feeder {
-    frames: hitch_bus::Publisher<RgbdFrameV1>,
-    keypoints: hitch_bus::Publisher<KeypointSetV1>,
-    status: hitch_bus::Publisher<ExecutionStatusV1>,
-    actions: hitch_bus::Subscriber<ActionV1>,
-    heartbeats: hitch_bus::Subscriber<HeartbeatV1>,
+    frames: hitch_bus::Publisher<RgbdFrameV2>,
+    keypoints: hitch_bus::Publisher<KeypointSetV2>,
+    status: hitch_bus::Publisher<ExecutionStatusV2>,
+    actions: hitch_bus::Subscriber<ActionV2>,
+    heartbeats: hitch_bus::Subscriber<HeartbeatV2>,
     obs: Obs,
 }
 
@@ -99,10 +99,10 @@ impl Feeder {
     /// One frame, then the keypoint set computed from frame `frame_seq` (its own by default).
     fn observe(&mut self, frame_seq: Option<u64>) -> u64 {
         let t = monotonic_ns();
-        let meta = FrameMeta { t_capture_ns: t, t_device_ns: t, depth_unit_m: 0.00025, flags: RgbdFrameV1::FLAG_POSE_VALID, intrinsics: hitch_sim::wrist_camera::intrinsics(), base_from_camera: self.obs.pose };
+        let meta = FrameMeta { t_capture_ns: t, t_device_ns: t, depth_unit_m: 0.00025, flags: RgbdFrameV2::FLAG_POSE_VALID, intrinsics: hitch_sim::wrist_camera::intrinsics(), base_from_camera: self.obs.pose };
         let (rgb, depth) = (&self.obs.rgb, &self.obs.depth);
         // SAFETY: write_into initialises the whole frame.
-        let f = unsafe { self.frames.publish_uninit(|m| RgbdFrameV1::write_into(m, &meta, rgb, depth).unwrap()) }.unwrap();
+        let f = unsafe { self.frames.publish_uninit(|m| RgbdFrameV2::write_into(m, &meta, rgb, depth).unwrap()) }.unwrap();
         let o = &self.obs;
         let pose = o.pose;
         self.keypoints
@@ -136,7 +136,7 @@ impl Feeder {
             .unwrap();
     }
 
-    fn actions(&self) -> Vec<ActionV1> {
+    fn actions(&self) -> Vec<ActionV2> {
         let mut v = Vec::new();
         while let Some(a) = self.actions.receive().unwrap() {
             v.push(*a);
@@ -145,7 +145,7 @@ impl Feeder {
     }
 
     /// The newest heartbeat of the inference process within `limit`.
-    fn health(&self, limit: Duration, want: impl Fn(&HeartbeatV1) -> bool) -> Option<HeartbeatV1> {
+    fn health(&self, limit: Duration, want: impl Fn(&HeartbeatV2) -> bool) -> Option<HeartbeatV2> {
         let t0 = Instant::now();
         while t0.elapsed() < limit {
             while let Some(h) = self.heartbeats.receive().unwrap() {
@@ -161,7 +161,7 @@ impl Feeder {
 
 /// Feeds observations every 200 ms and the servo's status every 100 ms for `d`; returns the
 /// actions seen.
-fn run_for(f: &mut Feeder, d: Duration, last: u64, running: Option<u64>, t_settled: u64, frame_seq: Option<u64>) -> Vec<ActionV1> {
+fn run_for(f: &mut Feeder, d: Duration, last: u64, running: Option<u64>, t_settled: u64, frame_seq: Option<u64>) -> Vec<ActionV2> {
     let t0 = Instant::now();
     let mut got = Vec::new();
     let mut k = 0;

@@ -9,7 +9,7 @@
 use hitch_bus::testing::TestDomain;
 use hitch_bus::Bus;
 use hitch_tests::{bin, logs};
-use shared_types::{services, ActionStatus, ActionV1, ExecOutcome, ExecutionStatusV1, KeypointSetV1, ProcessId, SimGroundTruthV1};
+use shared_types::{services, ActionStatus, ActionV2, ExecOutcome, ExecutionStatusV2, KeypointSetV2, ProcessId, SimGroundTruthV2};
 use std::collections::BTreeMap;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
@@ -66,10 +66,10 @@ fn the_process_set_with_the_expert_ties_a_half_hitch_and_stops() {
     let cfg = config(tmp.path(), &domain, "127.0.0.46");
     let run_dir = tmp.path().join("run");
     let tap = Bus::open(&domain.cfg, "mainjob-tap", ProcessId::Tool).unwrap();
-    let act_sub = tap.subscriber::<ActionV1>(services::ACTION).unwrap();
-    let st_sub = tap.subscriber::<ExecutionStatusV1>(services::EXEC_STATUS).unwrap();
-    let kp_sub = tap.subscriber::<KeypointSetV1>(services::KEYPOINTS).unwrap();
-    let gt_sub = tap.subscriber::<SimGroundTruthV1>(services::SIM_GROUND_TRUTH).unwrap();
+    let act_sub = tap.subscriber::<ActionV2>(services::ACTION).unwrap();
+    let st_sub = tap.subscriber::<ExecutionStatusV2>(services::EXEC_STATUS).unwrap();
+    let kp_sub = tap.subscriber::<KeypointSetV2>(services::KEYPOINTS).unwrap();
+    let gt_sub = tap.subscriber::<SimGroundTruthV2>(services::SIM_GROUND_TRUTH).unwrap();
     let log = std::fs::File::create(tmp.path().join("up.log")).unwrap();
     let mut up = Command::new(bin("hitch"))
         .args(["up", "--until-exit", "expert", "--duration-s", "420", "--config"])
@@ -83,11 +83,11 @@ fn the_process_set_with_the_expert_ties_a_half_hitch_and_stops() {
         .unwrap();
 
     let mut kp_capture: BTreeMap<u64, u64> = BTreeMap::new(); // keypoint seq → t_capture
-    let mut actions: Vec<ActionV1> = Vec::new();
+    let mut actions: Vec<ActionV2> = Vec::new();
     let mut settled_before: BTreeMap<u64, u64> = BTreeMap::new(); // action seq → last t_settled seen before it
     let mut done: BTreeMap<u64, ExecOutcome> = BTreeMap::new();
     let mut last_settled = 0u64;
-    let mut last_gt: Option<Box<SimGroundTruthV1>> = None;
+    let mut last_gt: Option<Box<SimGroundTruthV2>> = None;
     let t0 = Instant::now();
     let status = loop {
         if let Some(s) = up.try_wait().unwrap() {

@@ -9,7 +9,7 @@
 use hitch_bus::testing::TestDomain;
 use hitch_bus::Bus;
 use hitch_tests::{bin, drain, launch, logs, pick_place, sim_servo_config, wait_settled, Guard};
-use shared_types::{services, ExecOutcome, ExecutionStatusV1, ProcessId, SimGroundTruthV1};
+use shared_types::{services, ExecOutcome, ExecutionStatusV2, ProcessId, SimGroundTruthV2};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
@@ -23,12 +23,12 @@ fn motion_sim_s(name: &str, host: &str, factor: f64, clock: &str) -> f64 {
     let cfg = sim_servo_config(tmp.path(), &domain.cfg, host, &format!("realtime_factor = {factor}"), &servo);
     let run_dir = tmp.path().join("run");
     let tap = Bus::open(&domain.cfg, &format!("{name}-tap"), ProcessId::Tool).unwrap();
-    let gt = tap.subscriber::<SimGroundTruthV1>(services::SIM_GROUND_TRUTH).unwrap();
-    let st = tap.subscriber::<ExecutionStatusV1>(services::EXEC_STATUS).unwrap();
+    let gt = tap.subscriber::<SimGroundTruthV2>(services::SIM_GROUND_TRUTH).unwrap();
+    let st = tap.subscriber::<ExecutionStatusV2>(services::EXEC_STATUS).unwrap();
     let _up = Guard(launch(&cfg, &run_dir));
-    let mut truth: Vec<SimGroundTruthV1> = Vec::new();
-    let mut statuses: Vec<ExecutionStatusV1> = Vec::new();
-    let pump = |truth: &mut Vec<SimGroundTruthV1>, statuses: &mut Vec<ExecutionStatusV1>| drain(&gt, &st, truth, statuses);
+    let mut truth: Vec<SimGroundTruthV2> = Vec::new();
+    let mut statuses: Vec<ExecutionStatusV2> = Vec::new();
+    let pump = |truth: &mut Vec<SimGroundTruthV2>, statuses: &mut Vec<ExecutionStatusV2>| drain(&gt, &st, truth, statuses);
     wait_settled(&gt, &st, &mut truth, &mut statuses, Duration::from_secs(60), &run_dir);
     let (pick, place) = pick_place(truth.last().unwrap());
     let xyz = |p: [f32; 3]| format!("{},{},{}", p[0], p[1], p[2]);

@@ -1,7 +1,8 @@
 //! The servo process on the simulated cell over RTDE: a valid action from a command source runs to
 //! completion and the servo reports settled; when the command source dies mid-action the arm
 //! decelerates and is still within 50 ms after the heartbeat timeout (measured on the sim's
-//! ground-truth joint positions) and does not move again until a fresh action. A servo killed
+//! ground-truth joint positions), releases the rope and returns to the observation pose before
+//! it reports settled, and does not move again until a fresh action. A servo killed
 //! (kill -9) or terminated (SIGTERM) mid-motion leaves the arm still: the controller's RTDE
 //! watchdog, or the servo's own controlled stop; a restarted servo never resumes the action.
 
@@ -9,7 +10,7 @@ use hitch_bus::testing::TestDomain;
 use hitch_bus::Bus;
 use hitch_tests::{bin, drain, launch, logs, pick_place, sim_servo_config, terminate, wait_settled, Guard};
 use rt_config::clock::monotonic_ns;
-use shared_types::{services, ExecOutcome, ExecPhase, ExecReason, ExecutionStatusV1, ProcessId, SimGroundTruthV1};
+use shared_types::{services, ExecOutcome, ExecPhase, ExecReason, ExecutionStatusV2, ProcessId, SimGroundTruthV2};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
@@ -23,8 +24,8 @@ fn config(dir: &std::path::Path, domain: &TestDomain, host: &str) -> std::path::
 /// cell's ground truth and the servo's status. Fields drop in order: the set stops first.
 struct Set {
     up: Guard,
-    gt: hitch_bus::Subscriber<SimGroundTruthV1>,
-    st: hitch_bus::Subscriber<ExecutionStatusV1>,
+    gt: hitch_bus::Subscriber<SimGroundTruthV2>,
+    st: hitch_bus::Subscriber<ExecutionStatusV2>,
     _tap: Bus,
     cfg: std::path::PathBuf,
     run_dir: std::path::PathBuf,
@@ -39,8 +40,8 @@ fn start(name: &str, host: &str, edit: impl FnOnce(String) -> String) -> Set {
     std::fs::write(&cfg, edit(std::fs::read_to_string(&cfg).unwrap())).unwrap();
     let run_dir = tmp.path().join("run");
     let tap = Bus::open(&domain.cfg, &format!("{name}-tap"), ProcessId::Tool).unwrap();
-    let gt = tap.subscriber::<SimGroundTruthV1>(services::SIM_GROUND_TRUTH).unwrap();
-    let st = tap.subscriber::<ExecutionStatusV1>(services::EXEC_STATUS).unwrap();
+    let gt = tap.subscriber::<SimGroundTruthV2>(services::SIM_GROUND_TRUTH).unwrap();
+    let st = tap.subscriber::<ExecutionStatusV2>(services::EXEC_STATUS).unwrap();
     let up = Guard(launch(&cfg, &run_dir));
     Set { up, gt, st, _tap: tap, cfg, run_dir, _domain: domain, _tmp: tmp }
 }
@@ -65,9 +66,9 @@ fn max_dq(a: &[f64; 6], b: &[f64; 6]) -> f64 {
 fn servo_completes_an_action_and_stops_when_the_command_source_dies() {
     let mut set = start("servofault", "127.0.0.44", |t| t);
     let (gt, st, cfg, run_dir) = (&set.gt, &set.st, set.cfg.clone(), set.run_dir.clone());
-    let mut truth: Vec<SimGroundTruthV1> = Vec::new();
-    let mut statuses: Vec<ExecutionStatusV1> = Vec::new();
-    let pump = |truth: &mut Vec<SimGroundTruthV1>, statuses: &mut Vec<ExecutionStatusV1>| drain(gt, st, truth, statuses);
+    let mut truth: Vec<SimGroundTruthV2> = Vec::new();
+    let mut statuses: Vec<ExecutionStatusV2> = Vec::new();
+    let pump = |truth: &mut Vec<SimGroundTruthV2>, statuses: &mut Vec<ExecutionStatusV2>| drain(gt, st, truth, statuses);
     // Wait until the servo is connected and settled at the observation pose.
     wait_settled(gt, st, &mut truth, &mut statuses, Duration::from_secs(40), &run_dir);
 
@@ -96,10 +97,12 @@ fn servo_completes_an_action_and_stops_when_the_command_source_dies() {
     // 2. The source dies mid-action: kill it during the transport. A scheduling stall of this
     // shared VM can cut the RTDE link first (reported as RtdeLost); then the attempt is repeated.
     let mut attempts = 0;
+    let mut t_start_action2 = 0u64;
     let mut src = loop {
         attempts += 1;
         statuses.clear();
         let (pick, place) = pick_place(truth.last().unwrap());
+        t_start_action2 = truth.last().unwrap().header.t_capture_ns;
         let mut src = source(&cfg, pick, place);
         let t2 = Instant::now();
         let mut reached = false;
@@ -133,24 +136,43 @@ fn servo_completes_an_action_and_stops_when_the_command_source_dies() {
     let t_kill_ns = monotonic_ns();
     let _ = src.kill();
     let _ = src.wait();
+    // The servo stops, then (nobody will follow the action up) releases the rope and returns to
+    // the observation pose by itself before it reports settled again.
     let t3 = Instant::now();
-    while t3.elapsed() < Duration::from_millis(HB_TIMEOUT_MS + 1500) {
+    let resettled = loop {
+        assert!(t3.elapsed() < Duration::from_secs(30), "never settled again after the stop: {:?}\n{}", statuses.last(), logs(&run_dir));
         std::thread::sleep(Duration::from_millis(5));
         pump(&mut truth, &mut statuses);
-    }
-
-    let failed = statuses.iter().find(|s| s.outcome == ExecOutcome::Failed as u32).unwrap_or_else(|| panic!("no failure reported: {:?}\n{}", statuses.last(), logs(&run_dir)));
+        let failed = statuses.iter().find(|s| s.outcome == ExecOutcome::Failed as u32);
+        if let Some(s) = failed.and_then(|f| statuses.iter().find(|s| s.header.t_publish_ns > f.header.t_publish_ns && s.settled == 1)) {
+            break *s;
+        }
+    };
+    let failed = statuses.iter().find(|s| s.outcome == ExecOutcome::Failed as u32).unwrap();
     assert_eq!(failed.reason, ExecReason::HeartbeatTimeout as u32);
-    // Still from (kill + timeout + 50 ms) on: ground truth q changes by < 1e-4 rad between samples.
-    let still_from = t_kill_ns + (HB_TIMEOUT_MS + 50) * 1_000_000;
-    let after: Vec<&SimGroundTruthV1> = truth.iter().filter(|g| g.header.t_capture_ns >= still_from).collect();
-    assert!(after.len() > 20, "too few ground-truth samples after the stop");
+    // At rest by (kill + timeout + 50 ms): the first pair of ground-truth samples after the kill
+    // whose q differs by < 1e-4 rad.
+    let still_by = t_kill_ns + (HB_TIMEOUT_MS + 50) * 1_000_000;
     let moving_before = truth.iter().filter(|g| g.header.t_capture_ns < t_kill_ns).collect::<Vec<_>>();
     let w = &moving_before[moving_before.len().saturating_sub(3)..];
     assert!(max_dq(&w[0].q_rad, &w[w.len() - 1].q_rad) > 1e-3, "the arm was not moving when the source died");
-    for p in after.windows(2) {
+    let after: Vec<&SimGroundTruthV2> = truth.iter().filter(|g| g.header.t_capture_ns > t_kill_ns).collect();
+    let t_rest = after.windows(2).find(|p| max_dq(&p[0].q_rad, &p[1].q_rad) < 1e-4).map(|p| p[0].header.t_capture_ns);
+    assert!(t_rest.is_some_and(|t| t <= still_by), "not at rest by the heartbeat timeout + 50 ms: {:?} ms after the kill", t_rest.map(|t| (t - t_kill_ns) / 1_000_000));
+    let home = truth.iter().find(|g| g.header.t_capture_ns <= resettled.t_settled_ns && g.header.t_capture_ns >= t_start_action2).map(|g| g.q_rad).unwrap();
+    let at = truth.iter().filter(|g| g.header.t_capture_ns <= resettled.t_settled_ns).next_back().unwrap();
+    assert!(max_dq(&at.q_rad, &home) < 2e-3 && at.gripper_closed == 0, "settled away from the observation pose or with the rope held");
+    // Then still until a fresh action.
+    let t4 = Instant::now();
+    while t4.elapsed() < Duration::from_millis(1000) {
+        std::thread::sleep(Duration::from_millis(5));
+        pump(&mut truth, &mut statuses);
+    }
+    let later: Vec<&SimGroundTruthV2> = truth.iter().filter(|g| g.header.t_capture_ns > resettled.t_settled_ns).collect();
+    assert!(later.len() > 20, "too few ground-truth samples after the re-settle");
+    for p in later.windows(2) {
         let d = max_dq(&p[0].q_rad, &p[1].q_rad);
-        assert!(d < 1e-4, "arm moved {d} rad between samples after the stop deadline");
+        assert!(d < 1e-4, "arm moved {d} rad between samples after the re-settle");
     }
     // 3. The RTDE link is cut mid-action (the controller dies; the launcher restarts it): the
     // servo reports the link lost, reconnects to the new controller, and commands no motion.
@@ -189,7 +211,7 @@ fn servo_completes_an_action_and_stops_when_the_command_source_dies() {
         std::thread::sleep(Duration::from_millis(10));
         pump(&mut truth, &mut statuses);
     }
-    let fresh: Vec<&SimGroundTruthV1> = truth.iter().filter(|g| g.header.t_capture_ns > t_cut).collect();
+    let fresh: Vec<&SimGroundTruthV2> = truth.iter().filter(|g| g.header.t_capture_ns > t_cut).collect();
     assert!(
         fresh.len() > 10,
         "no ground truth from the restarted cell ({} samples in all, last at {:?}, cut at {t_cut})\n{}",
@@ -216,8 +238,8 @@ fn servo_status(run_dir: &std::path::Path) -> (i64, String, i64) {
 
 /// Ground truth after `from_ns` never moves by 1e-4 rad between samples (50 Hz) nor by 1e-3 rad
 /// in all (no slow creep); returns how many samples.
-fn still_after(truth: &[SimGroundTruthV1], from_ns: u64, what: &str) -> usize {
-    let after: Vec<&SimGroundTruthV1> = truth.iter().filter(|g| g.header.t_capture_ns >= from_ns).collect();
+fn still_after(truth: &[SimGroundTruthV2], from_ns: u64, what: &str) -> usize {
+    let after: Vec<&SimGroundTruthV2> = truth.iter().filter(|g| g.header.t_capture_ns >= from_ns).collect();
     for p in after.windows(2) {
         let d = max_dq(&p[0].q_rad, &p[1].q_rad);
         assert!(d < 1e-4, "{what}: the arm moved {d} rad between samples");
@@ -230,8 +252,8 @@ fn still_after(truth: &[SimGroundTruthV1], from_ns: u64, what: &str) -> usize {
 }
 
 /// The arm was moving just before `t_ns` (the fault hit a motion, not a pause).
-fn moving_before(truth: &[SimGroundTruthV1], t_ns: u64) -> bool {
-    let before: Vec<&SimGroundTruthV1> = truth.iter().filter(|g| g.header.t_capture_ns < t_ns).collect();
+fn moving_before(truth: &[SimGroundTruthV2], t_ns: u64) -> bool {
+    let before: Vec<&SimGroundTruthV2> = truth.iter().filter(|g| g.header.t_capture_ns < t_ns).collect();
     let w = &before[before.len().saturating_sub(3)..];
     w.len() >= 2 && max_dq(&w[0].q_rad, &w[w.len() - 1].q_rad) > 1e-3
 }
@@ -244,10 +266,10 @@ fn a_servo_killed_or_terminated_mid_motion_leaves_the_arm_still_and_never_resume
         text.replace("backoff_ms = 100, backoff_max_ms = 1000", "backoff_ms = 1000, backoff_max_ms = 2000")
     });
     let (gt, st, cfg, run_dir) = (&set.gt, &set.st, set.cfg.clone(), set.run_dir.clone());
-    let mut truth: Vec<SimGroundTruthV1> = Vec::new();
-    let mut statuses: Vec<ExecutionStatusV1> = Vec::new();
+    let mut truth: Vec<SimGroundTruthV2> = Vec::new();
+    let mut statuses: Vec<ExecutionStatusV2> = Vec::new();
     wait_settled(gt, st, &mut truth, &mut statuses, Duration::from_secs(40), &run_dir);
-    let pump_for = |d: Duration, truth: &mut Vec<SimGroundTruthV1>, statuses: &mut Vec<ExecutionStatusV1>| {
+    let pump_for = |d: Duration, truth: &mut Vec<SimGroundTruthV2>, statuses: &mut Vec<ExecutionStatusV2>| {
         let t = Instant::now();
         while t.elapsed() < d {
             std::thread::sleep(Duration::from_millis(5));
@@ -255,7 +277,7 @@ fn a_servo_killed_or_terminated_mid_motion_leaves_the_arm_still_and_never_resume
         }
     };
     // An action from a live source, into its transport (the rope in the gripper).
-    let start_transport = |truth: &mut Vec<SimGroundTruthV1>, statuses: &mut Vec<ExecutionStatusV1>| -> Guard {
+    let start_transport = |truth: &mut Vec<SimGroundTruthV2>, statuses: &mut Vec<ExecutionStatusV2>| -> Guard {
         statuses.clear();
         let (pick, place) = pick_place(truth.last().unwrap());
         let src = Guard(source(&cfg, pick, place));
@@ -310,7 +332,7 @@ fn a_servo_killed_or_terminated_mid_motion_leaves_the_arm_still_and_never_resume
     // Watchdog 200 ms + the controller's stop.
     let n = still_after(&truth, t_kill_ns + 600_000_000, "after kill -9 and the restart");
     assert!(n > 50, "too few ground-truth samples after the kill ({n})");
-    let in_motion = |s: &&ExecutionStatusV1| (ExecPhase::PreGrasp as u32..=ExecPhase::Retreat as u32).contains(&s.phase) || s.phase == ExecPhase::Return as u32;
+    let in_motion = |s: &&ExecutionStatusV2| (ExecPhase::PreGrasp as u32..=ExecPhase::Retreat as u32).contains(&s.phase) || s.phase == ExecPhase::Return as u32;
     let resumed = statuses.iter().filter(|s| s.header.t_publish_ns > t_kill_ns).find(in_motion);
     assert!(resumed.is_none(), "the restarted servo ran an action: {resumed:?}");
     // It was the controller's watchdog that ended the program (as on a UR).
@@ -327,7 +349,7 @@ fn a_servo_killed_or_terminated_mid_motion_leaves_the_arm_still_and_never_resume
     let t_term_ns = monotonic_ns();
     pump_for(Duration::from_millis(2500), &mut truth, &mut statuses);
     assert!(moving_before(&truth, t_term_ns), "the arm was not moving at the SIGTERM");
-    let statuses: Vec<ExecutionStatusV1> = statuses.into_iter().filter(|s| s.header.t_publish_ns > t_term_ns).collect();
+    let statuses: Vec<ExecutionStatusV2> = statuses.into_iter().filter(|s| s.header.t_publish_ns > t_term_ns).collect();
     let stop = statuses.iter().find(|s| s.reason == ExecReason::Shutdown as u32);
     let stop = stop.unwrap_or_else(|| panic!("no Shutdown status after SIGTERM: {:?}\n{}", statuses.last(), logs(&run_dir)));
     assert_eq!(stop.phase, ExecPhase::Stopping as u32);

@@ -8,7 +8,7 @@ use hitch_bus::testing::TestDomain;
 use hitch_bus::Bus;
 use hitch_tests::{launch, logs, terminate, write_config};
 use nalgebra::Point3;
-use shared_types::{services, KeypointSetV1, KeypointStatus, ProcessId, SimGroundTruthV1};
+use shared_types::{services, KeypointSetV2, KeypointStatus, ProcessId, SimGroundTruthV2};
 use std::time::{Duration, Instant};
 
 fn distance_to_polyline(p: &Point3<f64>, line: &[Point3<f64>]) -> f64 {
@@ -28,8 +28,8 @@ fn keypoints_from_the_rendered_camera_lie_on_the_ground_truth_rope() {
     std::fs::write(&cfg, text).unwrap();
     let run_dir = tmp.path().join("run");
     let tap = Bus::open(&domain.cfg, "simcell-tap", ProcessId::Tool).unwrap();
-    let kp_sub = tap.subscriber::<KeypointSetV1>(services::KEYPOINTS).unwrap();
-    let gt_sub = tap.subscriber::<SimGroundTruthV1>(services::SIM_GROUND_TRUTH).unwrap();
+    let kp_sub = tap.subscriber::<KeypointSetV2>(services::KEYPOINTS).unwrap();
+    let gt_sub = tap.subscriber::<SimGroundTruthV2>(services::SIM_GROUND_TRUTH).unwrap();
     let mut up = launch(&cfg, &run_dir);
 
     let mut truth: Option<Vec<Point3<f64>>> = None;

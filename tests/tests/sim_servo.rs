@@ -5,11 +5,11 @@
 use hitch_bus::testing::TestDomain;
 use hitch_bus::Bus;
 use hitch_tests::{bin, terminate, write_config};
-use shared_types::{services, ProcessId, SimGroundTruthV1};
+use shared_types::{services, ProcessId, SimGroundTruthV2};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-fn latest_truth(sub: &hitch_bus::Subscriber<SimGroundTruthV1>, within: Duration) -> SimGroundTruthV1 {
+fn latest_truth(sub: &hitch_bus::Subscriber<SimGroundTruthV2>, within: Duration) -> SimGroundTruthV2 {
     let t0 = Instant::now();
     let mut last = None;
     while t0.elapsed() < within {
@@ -35,7 +35,7 @@ fn an_executed_pick_place_moves_the_rope_as_planned() {
     );
     let cfg = write_config(tmp.path(), &domain.cfg, &tmp.path().join("rec"), 15.0, &sim);
     let tap = Bus::open(&domain.cfg, "simservo-tap", ProcessId::Tool).unwrap();
-    let gt = tap.subscriber::<SimGroundTruthV1>(services::SIM_GROUND_TRUTH).unwrap();
+    let gt = tap.subscriber::<SimGroundTruthV2>(services::SIM_GROUND_TRUTH).unwrap();
     let log = tmp.path().join("sim.log");
     let f = std::fs::File::create(&log).unwrap();
     let mut simp = Command::new(bin("hitch"))

@@ -12,7 +12,7 @@ use hdrhistogram::Histogram;
 use hitch_perception::keypoints::{cover, ClusterParams, Keypoints, RopeClusterer};
 use hitch_perception::RopeEstimator;
 use hitch_telemetry::{fmt_ns, summarize};
-use shared_types::{KeypointSetV1, RgbdFrameV1, IMAGE_PIXELS};
+use shared_types::{KeypointSetV2, RgbdFrameV2, IMAGE_PIXELS};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -245,8 +245,8 @@ fn main() -> anyhow::Result<()> {
 fn frame_bench(args: &Args, stride: usize) -> anyhow::Result<(Vec<[f32; 3]>, Vec<[f32; 3]>)> {
     let cfg = rt_config::PerceptionConfig { kmeans_n_init: args.n_init, pixel_stride: stride, ..Default::default() };
     let mut est = RopeEstimator::new(&cfg);
-    // SAFETY: all-zero is a valid RgbdFrameV1 (plain data); 1.5 MB lives on the heap.
-    let mut frame: Box<RgbdFrameV1> = unsafe { Box::new_zeroed().assume_init() };
+    // SAFETY: all-zero is a valid RgbdFrameV2 (plain data); 1.5 MB lives on the heap.
+    let mut frame: Box<RgbdFrameV2> = unsafe { Box::new_zeroed().assume_init() };
     let mut rgb = vec![0u8; IMAGE_PIXELS * 3];
     let mut depth = vec![0u16; IMAGE_PIXELS];
     hitch_capture::synthetic::render(1, 0, &mut rgb, &mut depth);
@@ -254,16 +254,16 @@ fn frame_bench(args: &Args, stride: usize) -> anyhow::Result<(Vec<[f32; 3]>, Vec
         t_capture_ns: 1,
         t_device_ns: 1,
         depth_unit_m: hitch_capture::synthetic::DEPTH_UNIT_M,
-        flags: RgbdFrameV1::FLAG_POSE_VALID,
+        flags: RgbdFrameV2::FLAG_POSE_VALID,
         intrinsics: hitch_capture::synthetic::intrinsics(),
         base_from_camera: hitch_capture::synthetic::base_from_camera(),
     };
     {
-        let dst = unsafe { &mut *(frame.as_mut() as *mut RgbdFrameV1 as *mut core::mem::MaybeUninit<RgbdFrameV1>) };
-        RgbdFrameV1::write_into(dst, &meta, &rgb, &depth).map_err(|e| anyhow::anyhow!("{e}"))?;
+        let dst = unsafe { &mut *(frame.as_mut() as *mut RgbdFrameV2 as *mut core::mem::MaybeUninit<RgbdFrameV2>) };
+        RgbdFrameV2::write_into(dst, &meta, &rgb, &depth).map_err(|e| anyhow::anyhow!("{e}"))?;
     }
-    // SAFETY: all-zero is a valid KeypointSetV1.
-    let mut out: Box<KeypointSetV1> = unsafe { Box::new_zeroed().assume_init() };
+    // SAFETY: all-zero is a valid KeypointSetV2.
+    let mut out: Box<KeypointSetV2> = unsafe { Box::new_zeroed().assume_init() };
     let (mut hseg, mut hd, mut hk, mut hs, mut ht) = (hist(), hist(), hist(), hist(), hist());
     for i in 0..args.reps + 3 {
         let t = est.estimate(&frame, &mut out);

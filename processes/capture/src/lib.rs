@@ -20,7 +20,7 @@ use hitch_runtime::Context;
 use rt_config::clock::monotonic_ns;
 use rt_config::timer::{PeriodicTimer, TimerError};
 use rt_config::CaptureSource;
-use shared_types::{services, FrameMeta, HealthState, RgbdFrameV1};
+use shared_types::{services, FrameMeta, HealthState, RgbdFrameV2};
 use std::time::Duration;
 use thiserror::Error;
 
@@ -50,7 +50,7 @@ fn run_replay(ctx: &mut Context) -> anyhow::Result<()> {
         .with_context(|| format!("loading recording {}", replay.path.display()))?;
     let metas: Vec<FrameMeta> = frames.iter().map(|f| f.meta(&manifest)).collect();
 
-    let mut publisher = ctx.bus.publisher::<RgbdFrameV1>(services::CAMERA_RGBD)?;
+    let mut publisher = ctx.bus.publisher::<RgbdFrameV2>(services::CAMERA_RGBD)?;
     let mut heartbeat = ctx.heartbeat()?;
     let mut flush = ctx.flush_schedule();
     let st_period = ctx.hist.stage("period_error")?;
@@ -81,7 +81,7 @@ fn run_replay(ctx: &mut Context) -> anyhow::Result<()> {
             let mut write_result = Ok(());
             let sent = unsafe {
                 publisher.publish_uninit(|dst| {
-                    write_result = RgbdFrameV1::write_into(dst, &meta, &frame.rgb, &frame.depth);
+                    write_result = RgbdFrameV2::write_into(dst, &meta, &frame.rgb, &frame.depth);
                 })
             };
             write_result.context("recorded frame has the wrong size")?;
@@ -116,8 +116,8 @@ fn run_replay(ctx: &mut Context) -> anyhow::Result<()> {
 }
 
 fn run_sim(ctx: &mut Context) -> anyhow::Result<()> {
-    let input = ctx.bus.subscriber::<RgbdFrameV1>(services::SIM_CAMERA_RGBD)?;
-    let mut publisher = ctx.bus.publisher::<RgbdFrameV1>(services::CAMERA_RGBD)?;
+    let input = ctx.bus.subscriber::<RgbdFrameV2>(services::SIM_CAMERA_RGBD)?;
+    let mut publisher = ctx.bus.publisher::<RgbdFrameV2>(services::CAMERA_RGBD)?;
     let mut heartbeat = ctx.heartbeat()?;
     let mut flush = ctx.flush_schedule();
     let st_forward = ctx.hist.stage("forward")?;
@@ -136,7 +136,7 @@ fn run_sim(ctx: &mut Context) -> anyhow::Result<()> {
             // SAFETY: write_into initialises every field (sizes are fixed by the type).
             let sent = unsafe {
                 publisher.publish_uninit(|dst| {
-                    write_result = RgbdFrameV1::write_into(dst, &meta, &frame.rgb, &frame.depth);
+                    write_result = RgbdFrameV2::write_into(dst, &meta, &frame.rgb, &frame.depth);
                 })
             };
             write_result.context("frame size")?;

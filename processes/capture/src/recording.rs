@@ -9,7 +9,7 @@
 //! Everything is readable from Python with `json` and `numpy.load`.
 
 use serde::{Deserialize, Serialize};
-use shared_types::{CameraIntrinsics, FrameMeta, Pose, RgbdFrameV1, IMAGE_HEIGHT_PX, IMAGE_PIXELS, IMAGE_WIDTH_PX};
+use shared_types::{CameraIntrinsics, FrameMeta, Pose, RgbdFrameV2, IMAGE_HEIGHT_PX, IMAGE_PIXELS, IMAGE_WIDTH_PX};
 use std::io::{BufRead, Write};
 use std::path::{Path, PathBuf};
 use thiserror::Error;
@@ -109,7 +109,7 @@ impl Frame {
             t_capture_ns: self.entry.t_capture_ns,
             t_device_ns: self.entry.t_device_ns,
             depth_unit_m: manifest.depth_unit_m,
-            flags: if self.entry.pose_valid { RgbdFrameV1::FLAG_POSE_VALID } else { 0 },
+            flags: if self.entry.pose_valid { RgbdFrameV2::FLAG_POSE_VALID } else { 0 },
             intrinsics: (&manifest.intrinsics).into(),
             base_from_camera: Pose { rotation: self.entry.rotation, translation_m: self.entry.translation_m },
         }
@@ -181,7 +181,7 @@ impl Writer {
             seq,
             t_capture_ns: meta.t_capture_ns,
             t_device_ns: meta.t_device_ns,
-            pose_valid: meta.flags & RgbdFrameV1::FLAG_POSE_VALID != 0,
+            pose_valid: meta.flags & RgbdFrameV2::FLAG_POSE_VALID != 0,
             rotation: meta.base_from_camera.rotation,
             translation_m: meta.base_from_camera.translation_m,
         };

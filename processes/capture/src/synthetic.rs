@@ -4,7 +4,7 @@
 //! seed.
 
 use crate::recording::{Manifest, RecordingError, Writer};
-use shared_types::{CameraIntrinsics, FrameMeta, Pose, RgbdFrameV1, IMAGE_HEIGHT_PX, IMAGE_PIXELS, IMAGE_WIDTH_PX};
+use shared_types::{CameraIntrinsics, FrameMeta, Pose, RgbdFrameV2, IMAGE_HEIGHT_PX, IMAGE_PIXELS, IMAGE_WIDTH_PX};
 use std::path::Path;
 
 pub const DEPTH_UNIT_M: f32 = 0.000_25;
@@ -138,7 +138,7 @@ pub fn write_recording(dir: &Path, frames: usize, seed: u64, rate_hz: f64) -> Re
             t_capture_ns: t,
             t_device_ns: t,
             depth_unit_m: DEPTH_UNIT_M,
-            flags: RgbdFrameV1::FLAG_POSE_VALID,
+            flags: RgbdFrameV2::FLAG_POSE_VALID,
             intrinsics: intrinsics(),
             base_from_camera: base_from_camera(),
         };
@@ -191,7 +191,7 @@ mod tests {
         assert!(frames[1].rgb == rgb && frames[1].depth == depth);
         let meta = frames[0].meta(&m2);
         assert!(meta.base_from_camera.is_rigid(1e-12));
-        assert_eq!(meta.flags, RgbdFrameV1::FLAG_POSE_VALID);
+        assert_eq!(meta.flags, RgbdFrameV2::FLAG_POSE_VALID);
     }
 
     #[test]

@@ -3,13 +3,17 @@
 //! protocol with the servo exactly as inference will:
 //!
 //! 1. wait until the servo reports the arm settled at the observation pose
-//!    (`ExecutionStatusV1::settled`, `t_settled_ns`, `last_completed_action_seq` = our last);
+//!    (`ExecutionStatusV2::settled`, `t_settled_ns`, `last_completed_action_seq` = our last; a
+//!    process that has sent nothing yet takes the first settled status published after it
+//!    started — after a stop the servo reports settled only once it has released the rope and
+//!    is back at the observation pose — and, when the servo handled actions before it (it is a
+//!    restarted expert), takes over the tie from the rope as it lies, `Expert::resume`);
 //! 2. let the rope settle `expert.settle_ms`, then take the first keypoint set and ground truth
 //!    captured after that;
 //! 3. check the last phase took (retry or give up), plan the next action from ground truth,
 //!    quantize it to the policy's action space in that observation (`hitch_policy`: pick the
 //!    nearest keypoint, θ its bin's centre, place its cell's centre on the table — exactly as
-//!    the demonstration recorder does) and publish one `ActionV1` (seq after the servo's last
+//!    the demonstration recorder does) and publish one `ActionV2` (seq after the servo's last
 //!    handled, time of validity = the keypoint set's);
 //! 4. wait for the servo's outcome for that seq; done → 1, rejected/failed/timeout → stop.
 //!
@@ -22,7 +26,7 @@ use hitch_demos::expert::{diagram, Expert, ExpertParams, RopeView};
 use hitch_runtime::Context;
 use rt_config::clock::monotonic_ns;
 use serde::Serialize;
-use shared_types::{services, ActionStatus, ActionV1, ExecOutcome, ExecutionStatusV1, HealthState, KeypointSetV1, KeypointStatus, SimGroundTruthV1};
+use shared_types::{services, ActionStatus, ActionV2, ExecOutcome, ExecutionStatusV2, HealthState, KeypointSetV2, KeypointStatus, SimGroundTruthV2};
 use std::time::Duration;
 
 #[derive(Debug, Clone, Serialize)]
@@ -54,8 +58,9 @@ pub struct Outcome {
 }
 
 enum State {
-    /// Waiting for the servo to be settled with our last action (0 = none) completed.
-    WaitSettled { after_seq: u64 },
+    /// Waiting for the servo to be settled with our last action completed (`None`: this
+    /// process has sent nothing yet; any settled status published after it started counts).
+    WaitSettled { after_seq: Option<u64> },
     /// Settled at `t_ns`; waiting for an observation captured after `t_ns + settle`.
     Observe { not_before_ns: u64, after_action: bool },
     /// Action `seq` published at `t_ns`.
@@ -63,7 +68,7 @@ enum State {
 }
 
 /// Pixel of a base-frame point in the keypoint set's camera.
-fn pixel(kp: &KeypointSetV1, p: [f64; 3]) -> Option<[f64; 2]> {
+fn pixel(kp: &KeypointSetV2, p: [f64; 3]) -> Option<[f64; 2]> {
     use hitch_perception::segment::{project, to_camera};
     project(&kp.intrinsics, to_camera(&kp.base_from_camera, p))
 }
@@ -74,10 +79,10 @@ pub fn run(ctx: &mut Context) -> anyhow::Result<()> {
     let params = ExpertParams::for_sim(&ctx.config.sim);
     let space = hitch_policy::ActionSpace::from_config(&ctx.config.policy);
     let table_z_m = ctx.config.perception.table_z_m;
-    let keypoints = ctx.bus.subscriber::<KeypointSetV1>(services::KEYPOINTS)?;
-    let truth = ctx.bus.subscriber::<SimGroundTruthV1>(services::SIM_GROUND_TRUTH)?;
-    let status = ctx.bus.subscriber::<ExecutionStatusV1>(services::EXEC_STATUS)?;
-    let mut actions = ctx.bus.publisher::<ActionV1>(services::ACTION)?;
+    let keypoints = ctx.bus.subscriber::<KeypointSetV2>(services::KEYPOINTS)?;
+    let truth = ctx.bus.subscriber::<SimGroundTruthV2>(services::SIM_GROUND_TRUTH)?;
+    let status = ctx.bus.subscriber::<ExecutionStatusV2>(services::EXEC_STATUS)?;
+    let mut actions = ctx.bus.publisher::<ActionV2>(services::ACTION)?;
     let mut heartbeat = ctx.heartbeat()?;
     let mut flush = ctx.flush_schedule();
     let st_in = ctx.hist.stage("input_age")?;
@@ -88,11 +93,14 @@ pub fn run(ctx: &mut Context) -> anyhow::Result<()> {
     let timeout_ns = cfg.action_timeout_ms * 1_000_000;
     let t_start = monotonic_ns();
     // The last of each input (ground truth is ~3 KB, keypoint sets ~1.5 KB).
-    let mut gt: Box<SimGroundTruthV1> = Box::new(unsafe { std::mem::zeroed() });
-    let mut kp: Box<KeypointSetV1> = Box::new(unsafe { std::mem::zeroed() });
-    let mut es: Option<ExecutionStatusV1> = None;
+    let mut gt: Box<SimGroundTruthV2> = Box::new(unsafe { std::mem::zeroed() });
+    let mut kp: Box<KeypointSetV2> = Box::new(unsafe { std::mem::zeroed() });
+    let mut es: Option<ExecutionStatusV2> = None;
     let mut expert: Option<Expert> = None;
-    let mut state = State::WaitSettled { after_seq: 0 };
+    let mut state = State::WaitSettled { after_seq: None };
+    // Set when the servo had handled actions before this process's first: a predecessor's (a
+    // restart) — the expert then takes over the rope as it lies (`Expert::resume`).
+    let mut resumed = false;
     let mut log: Vec<ActionRecord> = Vec::new();
     let mut stop: Option<String> = None;
 
@@ -119,11 +127,19 @@ pub fn run(ctx: &mut Context) -> anyhow::Result<()> {
         }
         match state {
             State::WaitSettled { after_seq } => {
-                if let Some(s) = es.filter(|s| s.settled == 1 && s.t_settled_ns != 0 && s.last_completed_action_seq == after_seq) {
+                let ours = |s: &ExecutionStatusV2| match after_seq {
+                    Some(seq) => s.last_completed_action_seq == seq,
+                    None => s.header.t_publish_ns > t_start,
+                };
+                if let Some(s) = es.filter(|s| s.settled == 1 && s.t_settled_ns != 0 && ours(s)) {
                     // Our seq continues after whatever the servo handled last (a restarted
                     // expert, or inference earlier in the same servo's life).
-                    actions.resume_after(s.action_seq);
-                    state = State::Observe { not_before_ns: s.t_settled_ns + settle_ns, after_action: after_seq != 0 };
+                    actions.resume_after(s.action_seq.max(s.last_completed_action_seq));
+                    if after_seq.is_none() && (s.action_seq != 0 || s.last_completed_action_seq != 0) {
+                        resumed = true;
+                        eprintln!("hitch-expert: the servo handled actions up to {} before this process: taking over the rope as it lies", s.action_seq.max(s.last_completed_action_seq));
+                    }
+                    state = State::Observe { not_before_ns: s.t_settled_ns + settle_ns, after_action: after_seq.is_some() };
                     heartbeat.set(HealthState::Ok, "observing");
                 }
             }
@@ -138,7 +154,7 @@ pub fn run(ctx: &mut Context) -> anyhow::Result<()> {
                     stop = Some("ground truth without a usable centreline".into());
                     break true;
                 };
-                let ex = expert.get_or_insert_with(|| Expert::new(params, gt.seed));
+                let ex = expert.get_or_insert_with(|| if resumed { Expert::resume(params, gt.seed, &view) } else { Expert::new(params, gt.seed) });
                 if after_action {
                     if let Err(e) = ex.observe(&view) {
                         stop = Some(format!("{e:?}"));
@@ -220,7 +236,7 @@ pub fn run(ctx: &mut Context) -> anyhow::Result<()> {
                             r.outcome = "done".into();
                             r.duration_s = (now - t_ns) as f64 * 1e-9;
                         }
-                        state = State::WaitSettled { after_seq: seq };
+                        state = State::WaitSettled { after_seq: Some(seq) };
                     }
                     Some(o @ (ExecOutcome::Rejected | ExecOutcome::Failed)) => {
                         let why = format!("servo: action {seq} {o:?} ({})", s.map(|s| s.detail.as_str().to_string()).unwrap_or_default());

@@ -2,13 +2,13 @@
 //! Algorithm 1's protocol with the servo (the protocol the expert process speaks):
 //!
 //! 1. wait until the servo reports the arm settled at the observation pose
-//!    (`ExecutionStatusV1::settled`, `t_settled_ns`); a fresh process takes whatever the servo
+//!    (`ExecutionStatusV2::settled`, `t_settled_ns`); a fresh process takes whatever the servo
 //!    last handled and continues its seq after it (exactly-once across restarts);
 //! 2. give the rope `inference.settle_ms`, then take the first valid keypoint set captured after
 //!    that whose RGB frame (matched by frame seq) is still held from shared memory — a frame no
 //!    longer there is skipped with a status, never guessed;
 //! 3. run the ONNX policy (`hitch_policy`) on the frame's RGB, the 20 keypoints and their pixels;
-//!    done → stop; else publish one `ActionV1`: pick = the keypoint (the jaws `pick_depth_m` below
+//!    done → stop; else publish one `ActionV2`: pick = the keypoint (the jaws `pick_depth_m` below
 //!    it) with its SVD grasp yaw, θ = the rotation bin's centre, place = where the camera ray
 //!    through the place cell's centre meets the plane `place_height_m` above the table;
 //! 4. wait for the servo's outcome for that seq; done → 1; rejected/failed → a fresh observation
@@ -28,7 +28,7 @@ use hitch_policy::{ActionSpace, Camera};
 use hitch_runtime::Context;
 use rt_config::clock::monotonic_ns;
 use serde::Serialize;
-use shared_types::{services, ActionStatus, ActionV1, ExecOutcome, ExecutionStatusV1, HealthState, KeypointSetV1, KeypointStatus, RgbdFrameV1};
+use shared_types::{services, ActionStatus, ActionV2, ExecOutcome, ExecutionStatusV2, HealthState, KeypointSetV2, KeypointStatus, RgbdFrameV2};
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
@@ -166,11 +166,11 @@ impl Recorder {
 /// The last two RGB-D frames, held from shared memory so the frame a keypoint set came from
 /// can be fed to the model without a copy.
 struct Frames {
-    held: [Option<hitch_bus::Received<RgbdFrameV1>>; 2],
+    held: [Option<hitch_bus::Received<RgbdFrameV2>>; 2],
 }
 
 impl Frames {
-    fn drain(&mut self, sub: &hitch_bus::Subscriber<RgbdFrameV1>) -> Result<(), hitch_bus::ReceiveError> {
+    fn drain(&mut self, sub: &hitch_bus::Subscriber<RgbdFrameV2>) -> Result<(), hitch_bus::ReceiveError> {
         loop {
             // Room for the next one: release the older of two (the subscriber lends two at most).
             if self.held.iter().all(|h| h.is_some()) {
@@ -183,7 +183,7 @@ impl Frames {
         }
     }
 
-    fn find(&self, seq: u64) -> Option<&RgbdFrameV1> {
+    fn find(&self, seq: u64) -> Option<&RgbdFrameV2> {
         self.held.iter().flatten().map(|s| &**s).find(|f| f.header.seq == seq)
     }
 }
@@ -200,10 +200,10 @@ pub fn run(ctx: &mut Context) -> anyhow::Result<()> {
     let cfg = ctx.config.inference.clone();
     let space = ActionSpace::from_config(&ctx.config.policy);
     let table_z_m = ctx.config.perception.table_z_m;
-    let keypoints = ctx.bus.subscriber::<KeypointSetV1>(services::KEYPOINTS)?;
-    let frames_sub = ctx.bus.subscriber::<RgbdFrameV1>(services::CAMERA_RGBD)?;
-    let status = ctx.bus.subscriber::<ExecutionStatusV1>(services::EXEC_STATUS)?;
-    let mut actions = ctx.bus.publisher::<ActionV1>(services::ACTION)?;
+    let keypoints = ctx.bus.subscriber::<KeypointSetV2>(services::KEYPOINTS)?;
+    let frames_sub = ctx.bus.subscriber::<RgbdFrameV2>(services::CAMERA_RGBD)?;
+    let status = ctx.bus.subscriber::<ExecutionStatusV2>(services::EXEC_STATUS)?;
+    let mut actions = ctx.bus.publisher::<ActionV2>(services::ACTION)?;
     let mut heartbeat = ctx.heartbeat()?;
     let mut flush = ctx.flush_schedule();
     let st_in = ctx.hist.stage("input_age")?;
@@ -222,8 +222,8 @@ pub fn run(ctx: &mut Context) -> anyhow::Result<()> {
     };
     let mut out = Inference::new(&space);
     let mut frames = Frames { held: [None, None] };
-    let mut kp: Box<KeypointSetV1> = Box::new(unsafe { std::mem::zeroed() });
-    let mut es: Option<ExecutionStatusV1> = None;
+    let mut kp: Box<KeypointSetV2> = Box::new(unsafe { std::mem::zeroed() });
+    let mut es: Option<ExecutionStatusV2> = None;
     let mut state = State::WaitSettled { after_seq: None };
     let mut log: Vec<DecisionLog> = Vec::with_capacity(cfg.max_actions as usize + 1);
     let (mut n_actions, mut failures, mut missing_frames) = (0u32, 0u32, 0u64);
@@ -285,7 +285,10 @@ pub fn run(ctx: &mut Context) -> anyhow::Result<()> {
         };
         match state {
             State::WaitSettled { after_seq } => {
-                let Some(s) = es.filter(|s| s.settled == 1 && s.t_settled_ns != 0 && after_seq.is_none_or(|a| s.last_completed_action_seq == a)) else { continue };
+                // A fresh process (or a fresh observation after a failure): a settled status
+                // published after this process started, never a predecessor's stale one.
+                let ours = |s: &ExecutionStatusV2| after_seq.map_or(s.header.t_publish_ns > t_start, |a| s.last_completed_action_seq == a);
+                let Some(s) = es.filter(|s| s.settled == 1 && s.t_settled_ns != 0 && ours(s)) else { continue };
                 // Our seq continues after whatever the servo handled last (a restarted process,
                 // or another source earlier in the same servo's life): never a repeat.
                 actions.resume_after(s.action_seq.max(s.last_completed_action_seq));

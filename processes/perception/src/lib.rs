@@ -26,13 +26,13 @@ use rt_config::clock::monotonic_ns;
 use rt_config::PerceptionConfig;
 use segment::{RayTable, SegmentParams};
 use shared_types::{
-    services, HealthState, KeypointSetV1, KeypointStatus, RgbdFrameV1, RopeCloudHeaderV1, RopePointV1, IMAGE_HEIGHT_PX,
+    services, HealthState, KeypointSetV2, KeypointStatus, RgbdFrameV2, RopeCloudHeaderV2, RopePointV2, IMAGE_HEIGHT_PX,
     IMAGE_WIDTH_PX,
 };
 use std::time::Duration;
 
 /// Input checks every estimator relies on. Returns the status and a reason for a bad frame.
-pub fn check_frame(f: &RgbdFrameV1) -> Result<(), (KeypointStatus, &'static str)> {
+pub fn check_frame(f: &RgbdFrameV2) -> Result<(), (KeypointStatus, &'static str)> {
     if f.width_px as usize != IMAGE_WIDTH_PX || f.height_px as usize != IMAGE_HEIGHT_PX {
         return Err((KeypointStatus::InvalidFrame, "frame is not 640x480"));
     }
@@ -90,7 +90,7 @@ impl RopeEstimator {
     }
 
     /// Fills `out` (a zeroed sample) for `f`. Allocation-free after the first frame of a camera.
-    pub fn estimate(&mut self, f: &RgbdFrameV1, out: &mut KeypointSetV1) -> FrameTimes {
+    pub fn estimate(&mut self, f: &RgbdFrameV2, out: &mut KeypointSetV2) -> FrameTimes {
         let t0 = monotonic_ns();
         out.header.t_capture_ns = f.header.t_capture_ns;
         out.frame_seq = f.header.seq;
@@ -98,7 +98,7 @@ impl RopeEstimator {
         out.base_from_camera = f.base_from_camera;
         out.count = 0;
         let mut times = FrameTimes::default();
-        let fail = |out: &mut KeypointSetV1, status: KeypointStatus, why: &str| {
+        let fail = |out: &mut KeypointSetV2, status: KeypointStatus, why: &str| {
             out.status = status as u32;
             out.count = 0;
             out.detail.set(why);
@@ -164,8 +164,8 @@ impl RopeEstimator {
 }
 
 pub fn run(ctx: &mut Context) -> anyhow::Result<()> {
-    let frames = ctx.bus.subscriber::<RgbdFrameV1>(services::CAMERA_RGBD)?;
-    let mut publisher = ctx.bus.publisher::<KeypointSetV1>(services::KEYPOINTS)?;
+    let frames = ctx.bus.subscriber::<RgbdFrameV2>(services::CAMERA_RGBD)?;
+    let mut publisher = ctx.bus.publisher::<KeypointSetV2>(services::KEYPOINTS)?;
     let mut heartbeat = ctx.heartbeat()?;
     let mut flush = ctx.flush_schedule();
     let st_in = ctx.hist.stage("input_age")?;
@@ -178,7 +178,7 @@ pub fn run(ctx: &mut Context) -> anyhow::Result<()> {
     let mut estimator = RopeEstimator::new(&ctx.config.perception);
     // The segmented base-frame cloud of every valid frame, when asked for (tools, recording).
     let mut cloud_pub = match ctx.config.perception.publish_cloud {
-        true => Some(ctx.bus.slice_publisher::<RopePointV1, RopeCloudHeaderV1>(
+        true => Some(ctx.bus.slice_publisher::<RopePointV2, RopeCloudHeaderV2>(
             services::ROPE_CLOUD,
             ctx.config.perception.max_points,
         )?),
@@ -216,7 +216,7 @@ pub fn run(ctx: &mut Context) -> anyhow::Result<()> {
                     heartbeat.outputs_published += 1;
                     if let (Some(cp), KeypointStatus::Valid) = (cloud_pub.as_mut(), status) {
                         let cloud = estimator.cloud();
-                        let sent = cp.publish(RopePointV1::from_xyz_slice(cloud), |h| {
+                        let sent = cp.publish(RopePointV2::from_xyz_slice(cloud), |h| {
                             h.header.t_capture_ns = frame.header.t_capture_ns;
                             h.frame_seq = frame.header.seq;
                             h.point_count = cloud.len() as u32;
@@ -246,22 +246,22 @@ mod tests {
     use super::*;
     use shared_types::{CameraIntrinsics, Pose};
 
-    fn frame() -> Box<RgbdFrameV1> {
-        // SAFETY: all-zero is a valid RgbdFrameV1 (plain data).
-        let mut f: Box<RgbdFrameV1> = unsafe { Box::new_zeroed().assume_init() };
+    fn frame() -> Box<RgbdFrameV2> {
+        // SAFETY: all-zero is a valid RgbdFrameV2 (plain data).
+        let mut f: Box<RgbdFrameV2> = unsafe { Box::new_zeroed().assume_init() };
         f.header.seq = 7;
         f.header.t_capture_ns = 123;
         f.width_px = 640;
         f.height_px = 480;
         f.depth_unit_m = 0.00025;
         f.intrinsics = CameraIntrinsics { fx_px: 600.0, fy_px: 600.0, cx_px: 320.0, cy_px: 240.0, ..Default::default() };
-        f.flags = RgbdFrameV1::FLAG_POSE_VALID;
+        f.flags = RgbdFrameV2::FLAG_POSE_VALID;
         f.base_from_camera = Pose::IDENTITY;
         f
     }
 
     /// A synthetic rope-on-table frame (the recording generator's renderer).
-    fn rope_frame(seed: u64) -> Box<RgbdFrameV1> {
+    fn rope_frame(seed: u64) -> Box<RgbdFrameV2> {
         let mut f = frame();
         let mut rgb = vec![0u8; shared_types::IMAGE_PIXELS * 3];
         let mut depth = vec![0u16; shared_types::IMAGE_PIXELS];
@@ -269,7 +269,7 @@ mod tests {
         f
     }
 
-    fn synthetic_render(seed: u64, rgb: &mut [u8], depth: &mut [u16], f: &mut RgbdFrameV1) {
+    fn synthetic_render(seed: u64, rgb: &mut [u8], depth: &mut [u16], f: &mut RgbdFrameV2) {
         // Local copy of the capture crate's synthetic scene: camera 0.6 m above a table, looking
         // down, a 10 mm blue rope in a smooth curve.
         let k = f.intrinsics;
@@ -308,10 +308,10 @@ mod tests {
         f.depth.copy_from_slice(depth);
     }
 
-    fn estimate(f: &RgbdFrameV1, cfg: &PerceptionConfig) -> KeypointSetV1 {
+    fn estimate(f: &RgbdFrameV2, cfg: &PerceptionConfig) -> KeypointSetV2 {
         let mut e = RopeEstimator::new(cfg);
-        // SAFETY: all-zero is a valid KeypointSetV1.
-        let mut out: KeypointSetV1 = unsafe { core::mem::zeroed() };
+        // SAFETY: all-zero is a valid KeypointSetV2.
+        let mut out: KeypointSetV2 = unsafe { core::mem::zeroed() };
         e.estimate(f, &mut out);
         out
     }
@@ -401,7 +401,7 @@ mod tests {
         assert_eq!(estimate(&f, &cfg).status_code(), KeypointStatus::AllNoise);
     }
 
-    fn cloud_at(f: &RgbdFrameV1, stride: usize) -> Vec<[f32; 3]> {
+    fn cloud_at(f: &RgbdFrameV2, stride: usize) -> Vec<[f32; 3]> {
         let cfg = PerceptionConfig { pixel_stride: stride, ..PerceptionConfig::default() };
         let mut rays = RayTable::new();
         rays.ensure(&f.intrinsics);
@@ -434,7 +434,7 @@ mod tests {
     fn keypoints_of_a_decimated_frame_fit_the_full_resolution_cloud_as_well() {
         // Keypoints are one k-means optimum among several (centres slide along the rope), so
         // they are compared by the inertia of the full-resolution cloud about them.
-        let inertia = |cloud: &[[f32; 3]], kp: &KeypointSetV1| keypoints::cover(cloud, &kp.positions_base_m[..kp.count as usize]).0;
+        let inertia = |cloud: &[[f32; 3]], kp: &KeypointSetV2| keypoints::cover(cloud, &kp.positions_base_m[..kp.count as usize]).0;
         for seed in 1..=4 {
             let f = rope_frame(seed);
             let full = cloud_at(&f, 1);
@@ -479,7 +479,7 @@ mod tests {
     fn after_a_bad_frame_the_next_good_frame_is_served_fresh() {
         let cfg = PerceptionConfig::default();
         let mut e = RopeEstimator::new(&cfg);
-        let mut out: KeypointSetV1 = unsafe { core::mem::zeroed() };
+        let mut out: KeypointSetV2 = unsafe { core::mem::zeroed() };
         let mut bad = rope_frame(3);
         bad.depth.fill(0);
         bad.header.seq = 1;
@@ -487,11 +487,11 @@ mod tests {
         assert_eq!(out.status_code(), KeypointStatus::NoRopePoints);
         let mut good = rope_frame(3);
         good.header.seq = 2;
-        let mut out2: KeypointSetV1 = unsafe { core::mem::zeroed() };
+        let mut out2: KeypointSetV2 = unsafe { core::mem::zeroed() };
         e.estimate(&good, &mut out2);
         assert_eq!((out2.status_code(), out2.frame_seq, out2.count), (KeypointStatus::Valid, 2, 20));
         // And a bad one after a good one never reuses the old keypoints.
-        let mut out3: KeypointSetV1 = unsafe { core::mem::zeroed() };
+        let mut out3: KeypointSetV2 = unsafe { core::mem::zeroed() };
         e.estimate(&bad, &mut out3);
         assert_eq!((out3.status_code(), out3.count), (KeypointStatus::NoRopePoints, 0));
     }

@@ -10,7 +10,7 @@
 //! (rows the stride skips are never read): the rope is 6–10 px wide at the working distances,
 //! far denser than 20 keypoints need, and every later stage costs in proportion to the points.
 
-use shared_types::{CameraIntrinsics, Pose, RgbdFrameV1, IMAGE_HEIGHT_PX, IMAGE_PIXELS, IMAGE_WIDTH_PX};
+use shared_types::{CameraIntrinsics, Pose, RgbdFrameV2, IMAGE_HEIGHT_PX, IMAGE_PIXELS, IMAGE_WIDTH_PX};
 
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SegmentParams {
@@ -164,7 +164,7 @@ pub fn effective_stride(pixel_stride: usize) -> usize {
 }
 
 /// Segments `frame` into `cloud` (cleared first; never grows past its capacity).
-pub fn segment(frame: &RgbdFrameV1, rays: &RayTable, p: &SegmentParams, cloud: &mut Vec<[f32; 3]>) -> SegmentSummary {
+pub fn segment(frame: &RgbdFrameV2, rays: &RayTable, p: &SegmentParams, cloud: &mut Vec<[f32; 3]>) -> SegmentSummary {
     cloud.clear();
     let cap = cloud.capacity();
     let mut s = SegmentSummary::default();

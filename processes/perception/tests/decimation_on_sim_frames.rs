@@ -17,7 +17,7 @@ use hitch_npy::npz::read_member;
 use hitch_perception::keypoints::cover;
 use hitch_perception::RopeEstimator;
 use rt_config::PerceptionConfig;
-use shared_types::{CameraIntrinsics, FrameMeta, KeypointSetV1, KeypointStatus, Pose, RgbdFrameV1};
+use shared_types::{CameraIntrinsics, FrameMeta, KeypointSetV2, KeypointStatus, Pose, RgbdFrameV2};
 use std::path::{Path, PathBuf};
 
 fn fixture() -> PathBuf {
@@ -32,7 +32,7 @@ fn json_number(text: &str, key: &str) -> f64 {
     rest[..end].parse().unwrap_or_else(|e| panic!("{key}: {e}"))
 }
 
-fn load(step: &Path, meta_json: &str) -> Box<RgbdFrameV1> {
+fn load(step: &Path, meta_json: &str) -> Box<RgbdFrameV2> {
     let rgb = read_member::<u8>(step, "rgb").unwrap();
     let depth = read_member::<u16>(step, "depth").unwrap();
     let m = read_member::<f64>(step, "base_from_camera").unwrap();
@@ -45,7 +45,7 @@ fn load(step: &Path, meta_json: &str) -> Box<RgbdFrameV1> {
         t_capture_ns: 1,
         t_device_ns: 1,
         depth_unit_m: json_number(meta_json, "depth_unit_m") as f32,
-        flags: RgbdFrameV1::FLAG_POSE_VALID,
+        flags: RgbdFrameV2::FLAG_POSE_VALID,
         intrinsics: CameraIntrinsics {
             fx_px: json_number(meta_json, "fx_px") as f32,
             fy_px: json_number(meta_json, "fy_px") as f32,
@@ -55,14 +55,14 @@ fn load(step: &Path, meta_json: &str) -> Box<RgbdFrameV1> {
         },
         base_from_camera: pose,
     };
-    // SAFETY: all-zero is a valid RgbdFrameV1 (plain data).
-    let mut f: Box<RgbdFrameV1> = unsafe { Box::new_zeroed().assume_init() };
-    let dst = unsafe { &mut *(f.as_mut() as *mut RgbdFrameV1 as *mut core::mem::MaybeUninit<RgbdFrameV1>) };
-    RgbdFrameV1::write_into(dst, &meta, &rgb.data, &depth.data).unwrap();
+    // SAFETY: all-zero is a valid RgbdFrameV2 (plain data).
+    let mut f: Box<RgbdFrameV2> = unsafe { Box::new_zeroed().assume_init() };
+    let dst = unsafe { &mut *(f.as_mut() as *mut RgbdFrameV2 as *mut core::mem::MaybeUninit<RgbdFrameV2>) };
+    RgbdFrameV2::write_into(dst, &meta, &rgb.data, &depth.data).unwrap();
     f
 }
 
-fn inertia(cloud: &[[f32; 3]], kp: &KeypointSetV1) -> f64 {
+fn inertia(cloud: &[[f32; 3]], kp: &KeypointSetV2) -> f64 {
     cover(cloud, &kp.positions_base_m[..kp.count as usize]).0
 }
 
@@ -86,8 +86,8 @@ fn decimated_sim_frames_give_keypoints_that_fit_the_full_resolution_cloud() {
         steps.sort();
         for step in steps {
             let f = load(&step, &meta);
-            // SAFETY: all-zero is a valid KeypointSetV1.
-            let (mut k1, mut k2): (Box<KeypointSetV1>, Box<KeypointSetV1>) =
+            // SAFETY: all-zero is a valid KeypointSetV2.
+            let (mut k1, mut k2): (Box<KeypointSetV2>, Box<KeypointSetV2>) =
                 unsafe { (Box::new_zeroed().assume_init(), Box::new_zeroed().assume_init()) };
             full.estimate(&f, &mut k1);
             half.estimate(&f, &mut k2);
@@ -103,8 +103,8 @@ fn decimated_sim_frames_give_keypoints_that_fit_the_full_resolution_cloud() {
             // k-means' own spread on this frame: other seeds at full resolution.
             let mut seed_worst = 1.0f64;
             for o in others.iter_mut() {
-                // SAFETY: all-zero is a valid KeypointSetV1.
-                let mut k: Box<KeypointSetV1> = unsafe { Box::new_zeroed().assume_init() };
+                // SAFETY: all-zero is a valid KeypointSetV2.
+                let mut k: Box<KeypointSetV2> = unsafe { Box::new_zeroed().assume_init() };
                 o.estimate(&f, &mut k);
                 seed_worst = seed_worst.max(inertia(full.cloud(), &k) / inertia(full.cloud(), &k1));
             }

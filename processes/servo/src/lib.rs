@@ -20,11 +20,11 @@ use hitch_telemetry::{RtHistograms, StageHistograms};
 use rt_config::clock::monotonic_ns;
 use rt_config::timer::{PeriodicTimer, TimerError};
 use shared_types::{
-    services, ActionStatus, ActionV1, ExecOutcome, ExecPhase, ExecReason, ExecutionStatusV1, HealthState,
+    services, ActionStatus, ActionV2, ExecOutcome, ExecPhase, ExecReason, ExecutionStatusV2, HealthState,
 };
 
 /// Checks that an action may be executed at all (before any robot-specific check).
-pub fn validate(a: &ActionV1, last_handled_seq: u64, now_ns: u64, max_age_ns: u64) -> Result<(), ExecReason> {
+pub fn validate(a: &ActionV2, last_handled_seq: u64, now_ns: u64, max_age_ns: u64) -> Result<(), ExecReason> {
     if a.status_code() != ActionStatus::Valid {
         return Err(ExecReason::ActionNotValid);
     }
@@ -58,7 +58,7 @@ struct LastAction {
 }
 
 fn publish_status(
-    publisher: &mut Publisher<ExecutionStatusV1>,
+    publisher: &mut Publisher<ExecutionStatusV2>,
     phase: ExecPhase,
     last: &LastAction,
 ) -> Result<u64, hitch_bus::PublishError> {
@@ -66,7 +66,7 @@ fn publish_status(
 }
 
 fn publish_status_full(
-    publisher: &mut Publisher<ExecutionStatusV1>,
+    publisher: &mut Publisher<ExecutionStatusV2>,
     phase: ExecPhase,
     last: &LastAction,
     last_completed: u64,
@@ -91,6 +91,7 @@ fn publish_status_full(
             ExecReason::OutsideWorkspace => "action outside limits",
             ExecReason::Unreachable => "action not reachable",
             ExecReason::HeartbeatTimeout => "command source heartbeat lost: stopped",
+            ExecReason::SourceRestarted => "command source restarted: stopped",
             ExecReason::RtdeLost => "RTDE link lost",
             ExecReason::ProtectiveStop => "protective stop",
             ExecReason::Busy => "busy with another action",
@@ -102,8 +103,8 @@ fn publish_status_full(
 
 pub fn run(ctx: &mut Context) -> anyhow::Result<()> {
     let cfg = ctx.config.servo.clone();
-    let actions = ctx.bus.subscriber::<ActionV1>(services::ACTION)?;
-    let mut status = ctx.bus.publisher::<ExecutionStatusV1>(services::EXEC_STATUS)?;
+    let actions = ctx.bus.subscriber::<ActionV2>(services::ACTION)?;
+    let mut status = ctx.bus.publisher::<ExecutionStatusV2>(services::EXEC_STATUS)?;
     let mut heartbeat = ctx.heartbeat()?;
     let mut flush = ctx.flush_schedule();
     let mut status_every = Every::new(cfg.status_period_ms * 1_000_000);
@@ -186,9 +187,9 @@ pub fn run(ctx: &mut Context) -> anyhow::Result<()> {
 mod tests {
     use super::*;
 
-    fn action(seq: u64) -> ActionV1 {
-        // SAFETY: all-zero is a valid ActionV1.
-        let mut a: ActionV1 = unsafe { core::mem::zeroed() };
+    fn action(seq: u64) -> ActionV2 {
+        // SAFETY: all-zero is a valid ActionV2.
+        let mut a: ActionV2 = unsafe { core::mem::zeroed() };
         a.header.seq = seq;
         a.header.t_capture_ns = 1_000;
         a.status = ActionStatus::Valid as u32;
@@ -209,7 +210,7 @@ mod tests {
         let mut a = action(1);
         a.status = ActionStatus::NoModel as u32;
         assert_eq!(validate(&a, 0, 2_000, AGE), Err(ExecReason::ActionNotValid));
-        let zeroed: ActionV1 = unsafe { core::mem::zeroed() };
+        let zeroed: ActionV2 = unsafe { core::mem::zeroed() };
         assert_eq!(validate(&zeroed, 0, 2_000, AGE), Err(ExecReason::ActionNotValid));
         assert_eq!(validate(&action(3), 3, 2_000, AGE), Err(ExecReason::StaleSeq));
         assert_eq!(validate(&action(2), 3, 2_000, AGE), Err(ExecReason::StaleSeq));
@@ -236,9 +237,19 @@ mod tests {
 enum Mode {
     /// Holding where the arm is (the observation pose after a completed action).
     Idle,
-    Executing { exec: robot::Execution, source: usize },
-    /// Decelerating along the current path after `why`; then holding.
-    Stopping { why: ExecReason },
+    /// Running an action of `source`'s incarnation `incarnation` (its header's).
+    Executing { exec: robot::Execution, source: usize, incarnation: u64 },
+    /// Decelerating along the current path after `why`; then holding, or (the action's source
+    /// died) recovering to `home`, the observation pose the action started from.
+    Stopping { why: ExecReason, home: Option<motion::DownPose> },
+    /// After a stop whose sender died: releasing the rope and returning to the observation
+    /// pose; only then settled (for the source's next incarnation).
+    Recovering { exec: robot::Execution },
+}
+
+/// Stops whose action nobody will follow up: the servo takes the arm home itself.
+fn recovers_after(why: ExecReason) -> bool {
+    matches!(why, ExecReason::HeartbeatTimeout | ExecReason::SourceRestarted)
 }
 
 /// Heartbeat slots per source id (ProcessId codes are small).
@@ -248,8 +259,8 @@ const SOURCES: usize = 16;
 #[allow(clippy::too_many_arguments)]
 fn run_robot(
     ctx: &mut Context,
-    actions: hitch_bus::Subscriber<ActionV1>,
-    mut status: Publisher<ExecutionStatusV1>,
+    actions: hitch_bus::Subscriber<ActionV2>,
+    mut status: Publisher<ExecutionStatusV2>,
     mut heartbeat: hitch_runtime::Heartbeat,
     mut flush: Every,
     mut status_every: Every,
@@ -257,12 +268,12 @@ fn run_robot(
     [st_period, st_age, st_cycle]: [hitch_telemetry::StageId; 3],
 ) -> anyhow::Result<()> {
     use robot::{Command, RobotLink};
-    use shared_types::{HeartbeatV1, RobotStateV1};
+    use shared_types::{HeartbeatV2, RobotStateV2};
     let cfg = ctx.config.servo.clone();
     let model = ur_kinematics::UrModel::ur10e().with_tool(nalgebra::Isometry3::translation(0.0, 0.0, cfg.tcp_offset_m));
     let params = motion::MotionParams { lift_m: cfg.lift_m, ..motion::MotionParams::default() };
-    let hb_sub = ctx.bus.subscriber::<HeartbeatV1>(services::HEARTBEAT)?;
-    let mut state_pub = ctx.bus.publisher::<RobotStateV1>(services::ROBOT_STATE)?;
+    let hb_sub = ctx.bus.subscriber::<HeartbeatV2>(services::HEARTBEAT)?;
+    let mut state_pub = ctx.bus.publisher::<RobotStateV2>(services::ROBOT_STATE)?;
     let max_age_ns = cfg.max_observation_age_ms * 1_000_000;
     let hb_timeout_ns = cfg.heartbeat_timeout_ms * 1_000_000;
     let stale_ns = cfg.rtde_timeout_ms * 1_000_000;
@@ -285,6 +296,7 @@ fn run_robot(
     let mut prev_woke_ns = 0u64;
     let mut t_ctrl_prev_s = 0.0f64;
     let mut last_cmd = Command::hold(false);
+    let mut source_replaced = false;
     heartbeat.set(HealthState::Starting, "connecting to the controller");
 
     while !shutdown_requested() {
@@ -335,6 +347,13 @@ fn run_robot(
             let id = h.header.source as usize;
             if id < SOURCES {
                 last_seen_ns[id] = now;
+            }
+            // A beat under the running action's source id from another incarnation: the sender
+            // died and its successor is up (a restart faster than the heartbeat timeout).
+            if let Mode::Executing { source, incarnation, .. } = &mode {
+                if id == *source && h.header.incarnation != *incarnation {
+                    source_replaced = true;
+                }
             }
         }
 
@@ -404,7 +423,8 @@ fn run_robot(
             match verdict {
                 Ok(exec) => {
                     last = LastAction { outcome: ExecOutcome::InProgress, reason: ExecReason::None, ..answer(ExecReason::None) };
-                    mode = Mode::Executing { exec, source: a.header.source as usize };
+                    mode = Mode::Executing { exec, source: a.header.source as usize, incarnation: a.header.incarnation };
+                    source_replaced = false;
                     t_settled_ns = 0;
                 }
                 Err(reason) => {
@@ -428,13 +448,19 @@ fn run_robot(
                     }
                     Command::hold(st.gripper_closed())
                 }
-                Mode::Executing { exec, source } => {
+                Mode::Executing { exec, source, .. } => {
                     let src_age = now.saturating_sub(last_seen_ns[(*source).min(SOURCES - 1)]);
                     if st.protective_stop() {
                         last.outcome = ExecOutcome::Failed;
                         last.reason = ExecReason::ProtectiveStop;
                         mode = Mode::Idle;
                         Command::hold(st.gripper_closed())
+                    } else if source_replaced {
+                        // Once per event, not per cycle; no allocation.
+                        eprintln!("hitch-servo: command source {source} restarted mid-action: stopping");
+                        mode = Mode::Stopping { why: ExecReason::SourceRestarted, home: Some(exec.start_pose()) };
+                        phase = ExecPhase::Stopping;
+                        Command::stop(st.gripper_closed(), 10.0)
                     } else if src_age > hb_timeout_ns {
                         // Once per event, not per cycle; no allocation.
                         if last_seen_ns[(*source).min(SOURCES - 1)] == 0 {
@@ -442,7 +468,7 @@ fn run_robot(
                         } else {
                             eprintln!("hitch-servo: command source {source} silent for {} ms: stopping", src_age / 1_000_000);
                         }
-                        mode = Mode::Stopping { why: ExecReason::HeartbeatTimeout };
+                        mode = Mode::Stopping { why: ExecReason::HeartbeatTimeout, home: Some(exec.start_pose()) };
                         phase = ExecPhase::Stopping;
                         Command::stop(st.gripper_closed(), 10.0)
                     } else if !advance {
@@ -465,20 +491,62 @@ fn run_robot(
                                 Command::hold(st.gripper_closed())
                             }
                             Err(_) => {
-                                mode = Mode::Stopping { why: ExecReason::Unreachable };
+                                mode = Mode::Stopping { why: ExecReason::Unreachable, home: None };
                                 Command::stop(st.gripper_closed(), 10.0)
                             }
                         }
                     }
                 }
-                Mode::Stopping { why } => {
+                Mode::Stopping { why, home } => {
                     phase = ExecPhase::Stopping;
                     if st.still() {
                         last.outcome = ExecOutcome::Failed;
                         last.reason = *why;
-                        mode = Mode::Idle;
+                        let recovery = match home {
+                            Some(h) if recovers_after(*why) => match robot::Execution::recover(&model, &st, *h, &params) {
+                                Ok(e) => Some(e),
+                                Err(e) => {
+                                    // Once per event. The arm holds where it stopped; the next
+                                    // action plans from there.
+                                    eprintln!("hitch-servo: no way back to the observation pose ({e}): holding");
+                                    None
+                                }
+                            },
+                            _ => None,
+                        };
+                        mode = match recovery {
+                            Some(exec) => Mode::Recovering { exec },
+                            None => Mode::Idle,
+                        };
                     }
                     Command::stop(st.gripper_closed(), 10.0)
+                }
+                Mode::Recovering { exec } => {
+                    if st.protective_stop() {
+                        last.reason = ExecReason::ProtectiveStop;
+                        mode = Mode::Idle;
+                        Command::hold(st.gripper_closed())
+                    } else if !advance {
+                        last_cmd
+                    } else {
+                        match exec.step(&model, dt_s) {
+                            Ok(Some(c)) => {
+                                phase = exec.phase;
+                                c
+                            }
+                            Ok(None) => {
+                                phase = ExecPhase::Settling;
+                                if st.still() {
+                                    mode = Mode::Idle;
+                                }
+                                Command::hold(st.gripper_closed())
+                            }
+                            Err(_) => {
+                                mode = Mode::Stopping { why: last.reason, home: None };
+                                Command::stop(st.gripper_closed(), 10.0)
+                            }
+                        }
+                    }
                 }
             };
             last_cmd = cmd;

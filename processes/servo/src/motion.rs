@@ -79,7 +79,16 @@ pub enum PlanError {
     Unreachable { what: &'static str, why: ur_kinematics::IkError },
     #[error("{what}: no timing within the joint limits ({why})")]
     Limits { what: &'static str, why: TargetError },
+    #[error("the joints stand {offset_rad:.3} rad off the nearest pointing-down pose")]
+    OffPlan { offset_rad: f64 },
+    #[error("{what}: the joints need {total_s:.0} s for this motion (at most {MAX_PLAN_S} s): a wrist turn or an IK branch change")]
+    TooLong { what: &'static str, total_s: f64 },
 }
+
+/// The longest motion a plan may take: fitting to the joint limits stretches segments, and a
+/// plan that needs more than this (a jump the limits cannot absorb) is refused, never run or
+/// sampled further.
+pub const MAX_PLAN_S: f64 = 60.0;
 
 /// A TCP pose with the tool pointing down: position and yaw about the base z axis.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -130,7 +139,7 @@ pub struct Sample {
     pub done: bool,
 }
 
-fn min_jerk(s: f64) -> f64 {
+pub fn min_jerk(s: f64) -> f64 {
     let s = s.clamp(0.0, 1.0);
     s * s * s * (10.0 - 15.0 * s + 6.0 * s * s)
 }
@@ -169,23 +178,8 @@ impl Plan {
         let carry = above(place_m, p.lift_m, yaw_place);
         let put = above(place_m, p.grasp_offset_m, yaw_place);
         let post = above(place_m, p.hover_m, yaw_place);
-        let mut plan = Plan { segs: [Segment { phase: ExecPhase::Idle, from: start, to: start, duration_s: 0.0, gripper_closed: false }; MAX_SEGMENTS], n: 0, total_s: 0.0 };
-        let mut push = |phase, from: DownPose, to: DownPose, speed: f64, closed: bool, dwell_s: f64| {
-            let d = ((0..3).map(|i| (to.p_m[i] - from.p_m[i]).powi(2)).sum::<f64>()).sqrt();
-            let dyaw = (to.yaw_rad - from.yaw_rad).abs();
-            let (accel, yaw_accel) = if is_free_move(phase) { (p.free_accel_m_s2, p.free_yaw_accel_rad_s2) } else { (p.accel_m_s2, p.yaw_accel_rad_s2) };
-            // Minimum jerk peaks at 1.875× the mean speed and at 5.774·D/T² in acceleration:
-            // size the duration for both peaks, in translation and in yaw.
-            let t = (1.875 * d / speed)
-                .max(1.875 * dyaw / p.yaw_rate_rad_s)
-                .max((5.774 * d / accel).sqrt())
-                .max((5.774 * dyaw / yaw_accel).sqrt())
-                .max(dwell_s)
-                .max(0.05);
-            plan.segs[plan.n] = Segment { phase, from, to, duration_s: t, gripper_closed: closed };
-            plan.n += 1;
-            plan.total_s += t;
-        };
+        let mut plan = Plan::empty(start);
+        let mut push = |phase, from: DownPose, to: DownPose, speed: f64, closed: bool, dwell_s: f64| plan.push(phase, from, to, speed, closed, dwell_s, p);
         push(ExecPhase::PreGrasp, start, pre, p.free_speed_m_s, false, 0.0);
         push(ExecPhase::Descend, pre, grasp, p.approach_speed_m_s, false, 0.0);
         push(ExecPhase::Close, grasp, grasp, 1.0, true, p.close_s);
@@ -196,6 +190,47 @@ impl Plan {
         push(ExecPhase::Retreat, put, post, p.approach_speed_m_s, false, 0.0);
         push(ExecPhase::Return, post, start, p.free_speed_m_s, false, 0.0);
         Ok(plan)
+    }
+
+    /// The way back after an action was stopped part-way (its source died): release the rope
+    /// where the arm stands, rise `hover_m` straight up (at most to `home`'s height, at least
+    /// where it is), then the free move to `home` (the observation pose the action started
+    /// from). Gripper open throughout.
+    pub fn recovery(start: DownPose, home: DownPose, p: &MotionParams) -> Result<Plan, PlanError> {
+        let finite = start.p_m.iter().chain(&home.p_m).chain(&[start.yaw_rad, home.yaw_rad]).all(|v| v.is_finite());
+        if !finite {
+            return Err(PlanError::NonFinite);
+        }
+        let up_z = (start.p_m[2] + p.hover_m).min(home.p_m[2]).max(start.p_m[2]);
+        let up = DownPose { p_m: [start.p_m[0], start.p_m[1], up_z], yaw_rad: start.yaw_rad };
+        let mut plan = Plan::empty(start);
+        plan.push(ExecPhase::Open, start, start, 1.0, false, p.open_s, p);
+        plan.push(ExecPhase::Retreat, start, up, p.approach_speed_m_s, false, 0.0, p);
+        plan.push(ExecPhase::Return, up, home, p.free_speed_m_s, false, 0.0, p);
+        Ok(plan)
+    }
+
+    fn empty(start: DownPose) -> Plan {
+        Plan { segs: [Segment { phase: ExecPhase::Idle, from: start, to: start, duration_s: 0.0, gripper_closed: false }; MAX_SEGMENTS], n: 0, total_s: 0.0 }
+    }
+
+    /// Appends one minimum-jerk segment, timed by the speed and acceleration limits of its kind.
+    #[allow(clippy::too_many_arguments)]
+    fn push(&mut self, phase: ExecPhase, from: DownPose, to: DownPose, speed: f64, closed: bool, dwell_s: f64, p: &MotionParams) {
+        let d = ((0..3).map(|i| (to.p_m[i] - from.p_m[i]).powi(2)).sum::<f64>()).sqrt();
+        let dyaw = (to.yaw_rad - from.yaw_rad).abs();
+        let (accel, yaw_accel) = if is_free_move(phase) { (p.free_accel_m_s2, p.free_yaw_accel_rad_s2) } else { (p.accel_m_s2, p.yaw_accel_rad_s2) };
+        // Minimum jerk peaks at 1.875× the mean speed and at 5.774·D/T² in acceleration:
+        // size the duration for both peaks, in translation and in yaw.
+        let t = (1.875 * d / speed)
+            .max(1.875 * dyaw / p.yaw_rate_rad_s)
+            .max((5.774 * d / accel).sqrt())
+            .max((5.774 * dyaw / yaw_accel).sqrt())
+            .max(dwell_s)
+            .max(0.05);
+        self.segs[self.n] = Segment { phase, from, to, duration_s: t, gripper_closed: closed };
+        self.n += 1;
+        self.total_s += t;
     }
 
     pub fn segments(&self) -> &[Segment] {
@@ -275,6 +310,9 @@ impl Plan {
                     self.total_s += seg.duration_s * (k - 1.0);
                     seg.duration_s *= k;
                 }
+            }
+            if !(self.total_s <= MAX_PLAN_S) {
+                return Err(PlanError::TooLong { what: phase_name(self.segs[i].phase), total_s: self.total_s });
             }
         }
         Ok(ROUNDS)
@@ -387,6 +425,41 @@ mod tests {
         let closed: Vec<bool> = plan.segments().iter().map(|s| s.gripper_closed).collect();
         assert_eq!(closed, [false, false, true, true, true, true, false, false, false]);
         plan.check_reachable(&model(), &rt_config::SimConfig::default().q_initial_rad).unwrap();
+    }
+
+    #[test]
+    fn a_stopped_action_recovers_open_up_and_home() {
+        let p = MotionParams::default();
+        // Stopped mid-transport, the rope in the jaws, 6 cm over the table and rotated.
+        let stopped = DownPose { p_m: [0.75, 0.05, 0.065], yaw_rad: 0.4 };
+        let plan = Plan::recovery(stopped, start(), &p).unwrap();
+        let phases: Vec<ExecPhase> = plan.segments().iter().map(|s| s.phase).collect();
+        assert_eq!(phases, [ExecPhase::Open, ExecPhase::Retreat, ExecPhase::Return]);
+        assert!(plan.segments().iter().all(|s| !s.gripper_closed), "the rope is released first and the jaws stay open");
+        assert!(plan.segments()[0].duration_s >= p.open_s && plan.segments()[0].to == stopped, "opens where it stopped");
+        let up = plan.segments()[1].to;
+        assert!((up.p_m[2] - (0.065 + p.hover_m)).abs() < 1e-12 && up.p_m[0] == 0.75 && up.p_m[1] == 0.05, "straight up by hover_m: {up:?}");
+        let end = plan.sample(plan.total_s + 1.0);
+        assert!(end.done && end.pose == start(), "ends at the observation pose");
+        // Stopped higher than home less hover: the rise is capped at home's height, never down.
+        let high = DownPose { p_m: [0.7, 0.0, 0.70], yaw_rad: 0.0 };
+        let plan = Plan::recovery(high, start(), &p).unwrap();
+        assert!((plan.segments()[1].to.p_m[2] - 0.74).abs() < 1e-12);
+        let above = DownPose { p_m: [0.7, 0.0, 0.80], yaw_rad: 0.0 };
+        assert!((Plan::recovery(above, start(), &p).unwrap().segments()[1].to.p_m[2] - 0.80).abs() < 1e-12);
+        plan.check_reachable(&model(), &rt_config::SimConfig::default().q_initial_rad).unwrap();
+        // From a stop mid-transport: reachable and within the joint limits once fitted.
+        let q0 = rt_config::SimConfig::default().q_initial_rad;
+        let home = DownPose::from_iso(&model().fk(&q0));
+        let action = Plan::new(home, [0.75, 0.05, 0.005], 0.3, 0.5, [0.8, 0.2, 0.005], &p).unwrap();
+        let mid = action.sample(action.segments()[..4].iter().map(|s| s.duration_s).sum::<f64>() + 0.5).pose;
+        let q_mid = model().ik_nearest(&mid.iso(), &q0).unwrap();
+        let mut back = Plan::recovery(mid, home, &p).unwrap();
+        back.check_reachable(&model(), &q_mid).unwrap();
+        back.fit_to_joint_limits(&model(), &q_mid, 0.002, 1.0).unwrap();
+        assert!(all_samples_pass(&back, &q_mid, 1.2).is_ok());
+        let nan = DownPose { p_m: [f64::NAN, 0.0, 0.1], yaw_rad: 0.0 };
+        assert_eq!(Plan::recovery(nan, start(), &p).unwrap_err(), PlanError::NonFinite);
     }
 
     /// Every 2 ms sample of `plan` through the loop's joint check at `margin`.

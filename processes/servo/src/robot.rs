@@ -1,7 +1,7 @@
 //! The link to a UR controller: RTDE (state in, targets out at 500 Hz), robohitch's control
 //! program uploaded to the script port, and one action's execution cycle by cycle.
 
-use crate::motion::{joint_target, DownPose, MotionParams, Plan, PlanError, TargetError};
+use crate::motion::{joint_target, min_jerk, DownPose, MotionParams, Plan, PlanError, TargetError};
 use hitch_rtde::client::{ClientError, InputRecipe, OutputRecipe, RtdeClient};
 use hitch_rtde::codec::Value;
 use hitch_rtde::control_registers as reg;
@@ -233,13 +233,22 @@ impl RobotLink {
     }
 }
 
+/// The largest joint offset from pointing-down a recovery fades out (a stop at full speed
+/// leaves a few mrad); beyond it the servo holds where it stopped.
+pub const MAX_RECOVERY_OFFSET_RAD: f64 = 0.05;
+
 /// One action being executed: the plan and where along it the commands are.
 pub struct Execution {
     plan: Plan,
     t_s: f64,
+    /// The plan's joint target (IK of its pose) at the last command.
     q_cmd: [f64; 6],
     /// Joint velocity the last command implied (the acceleration check's reference).
     qd_cmd_rad_s: [f64; 6],
+    /// Where the joints stood beyond the plan's start pose (a stop leaves the tool off
+    /// pointing-down); faded out over `fade_s` along a minimum-jerk profile (0 for an action).
+    q_offset_rad: [f64; 6],
+    fade_s: f64,
     pub phase: ExecPhase,
     pub gripper_closed: bool,
 }
@@ -259,9 +268,35 @@ impl Execution {
             t_s: 0.0,
             q_cmd: state.q_rad,
             qd_cmd_rad_s: [0.0; 6],
+            q_offset_rad: [0.0; 6],
+            fade_s: 0.0,
             phase: ExecPhase::PreGrasp,
             gripper_closed: state.gripper_closed(),
         })
+    }
+
+    /// The recovery after a stop part-way through an action ([`Plan::recovery`]): from the
+    /// arm's current pose (at rest) back to `home`, releasing the rope first.
+    pub fn recover(model: &UrModel, state: &RobotState, home: DownPose, p: &MotionParams) -> Result<Execution, LinkError> {
+        // From the joints themselves (forward kinematics). A stop decelerates each joint on its
+        // own, so the tool is left a little off pointing-down: the plan starts at the nearest
+        // pointing-down pose, and the joints' offset from it fades out while the jaws open.
+        let start = DownPose::from_iso(&model.fk(&state.q_rad));
+        let q_down = model.ik_nearest(&start.iso(), &state.q_rad).map_err(|why| LinkError::Plan(PlanError::Unreachable { what: "stop", why }))?;
+        let q_offset_rad: [f64; 6] = std::array::from_fn(|j| state.q_rad[j] - q_down[j]);
+        let worst = q_offset_rad.iter().fold(0.0f64, |m, d| m.max(d.abs()));
+        if !(worst <= MAX_RECOVERY_OFFSET_RAD) {
+            return Err(LinkError::Plan(PlanError::OffPlan { offset_rad: worst }));
+        }
+        let mut plan = Plan::recovery(start, home, p)?;
+        plan.check_reachable(model, &q_down)?;
+        plan.fit_to_joint_limits(model, &q_down, 0.002, 1.0)?;
+        Ok(Execution { plan, t_s: 0.0, q_cmd: q_down, qd_cmd_rad_s: [0.0; 6], q_offset_rad, fade_s: p.open_s, phase: ExecPhase::Open, gripper_closed: false })
+    }
+
+    /// The TCP pose the plan starts from (for an action: the observation pose it returns to).
+    pub fn start_pose(&self) -> DownPose {
+        self.plan.segments().first().map_or(DownPose { p_m: [f64::NAN; 3], yaw_rad: f64::NAN }, |s| s.from)
     }
 
     pub fn total_s(&self) -> f64 {
@@ -280,7 +315,9 @@ impl Execution {
         (self.q_cmd, self.qd_cmd_rad_s) = joint_target(model, &s.pose, &self.q_cmd, &self.qd_cmd_rad_s, dt_s, 1.2)?;
         self.phase = s.phase;
         self.gripper_closed = s.gripper_closed;
-        Ok(Some(Command { cmd: reg::CMD_SERVO, q_rad: self.q_cmd, gripper_closed: s.gripper_closed, lookahead_s: 0.05, gain: 600.0, stop_decel_rad_s2: 4.0 }))
+        let fade = if self.fade_s > 0.0 { 1.0 - min_jerk(self.t_s / self.fade_s) } else { 0.0 };
+        let q_rad: [f64; 6] = std::array::from_fn(|j| self.q_cmd[j] + fade * self.q_offset_rad[j]);
+        Ok(Some(Command { cmd: reg::CMD_SERVO, q_rad, gripper_closed: s.gripper_closed, lookahead_s: 0.05, gain: 600.0, stop_decel_rad_s2: 4.0 }))
     }
 }
 

@@ -7,7 +7,7 @@
 
 use hitch_bus::Bus;
 use rt_config::clock::monotonic_ns;
-use shared_types::{services, ActionStatus, ActionV1, HealthState, HeartbeatV1, ProcessId};
+use shared_types::{services, ActionStatus, ActionV2, HealthState, HeartbeatV2, ProcessId};
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
@@ -31,10 +31,10 @@ fn main() {
     let place = xyz(&get("--place").expect("--place"));
     let theta: f32 = get("--theta-rad").and_then(|s| s.parse().ok()).unwrap_or(0.0);
     let bus = Bus::open(&cfg.bus, &format!("fault-source-{}", std::process::id()), ProcessId::Expert).expect("bus");
-    let mut hb = bus.publisher::<HeartbeatV1>(services::HEARTBEAT).expect("heartbeat");
-    let mut act = bus.publisher::<ActionV1>(services::ACTION).expect("action");
+    let mut hb = bus.publisher::<HeartbeatV2>(services::HEARTBEAT).expect("heartbeat");
+    let mut act = bus.publisher::<ActionV2>(services::ACTION).expect("action");
     // Exactly once across restarts: number actions after the last one the servo handled.
-    let status = bus.subscriber::<shared_types::ExecutionStatusV1>(services::EXEC_STATUS).expect("status");
+    let status = bus.subscriber::<shared_types::ExecutionStatusV2>(services::EXEC_STATUS).expect("status");
     let t0 = std::time::Instant::now();
     while t0.elapsed() < Duration::from_secs(2) {
         let mut seen = None;
