@@ -116,7 +116,12 @@ pub fn markdown(r: &Report) -> String {
     if let Some(m) = &r.model {
         s.push_str(&format!("Model: `{m}`  \n"));
     }
-    s.push_str(&format!("Config: `{}`; seeds {}–{}; wall time {:.0} s\n\n", r.config, r.seed, r.seed + r.trials.len().max(1) as u64 - 1, r.wall_s));
+    let n = (r.trials.len() + r.errors.len()).max(1) as u64;
+    s.push_str(&format!("Config: `{}`; seeds {}–{}; wall time {:.0} s", r.config, r.seed, r.seed + n - 1, r.wall_s));
+    if !r.errors.is_empty() {
+        s.push_str(&format!(" ({} of {n} trials did not run to a verdict and are not counted: below)", r.errors.len()));
+    }
+    s.push_str("\n\n");
     s.push_str("| stratum | trials | formed and holds | Wilson 95 % | formed | median actions |\n| --- | --- | --- | --- | --- | --- |\n");
     let row = |name: &str, x: &Summary| {
         format!(

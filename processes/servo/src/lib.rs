@@ -241,7 +241,7 @@ enum Mode {
     Executing { exec: robot::Execution, source: usize, incarnation: u64 },
     /// Decelerating along the current path after `why`; then holding, or (the action's source
     /// died) recovering to `home`, the observation pose the action started from.
-    Stopping { why: ExecReason, home: Option<motion::DownPose> },
+    Stopping { why: ExecReason, home: Option<[f64; 6]> },
     /// After a stop whose sender died: releasing the rope and returning to the observation
     /// pose; only then settled (for the source's next incarnation).
     Recovering { exec: robot::Execution },
@@ -458,7 +458,7 @@ fn run_robot(
                     } else if source_replaced {
                         // Once per event, not per cycle; no allocation.
                         eprintln!("hitch-servo: command source {source} restarted mid-action: stopping");
-                        mode = Mode::Stopping { why: ExecReason::SourceRestarted, home: Some(exec.start_pose()) };
+                        mode = Mode::Stopping { why: ExecReason::SourceRestarted, home: Some(exec.start_joints()) };
                         phase = ExecPhase::Stopping;
                         Command::stop(st.gripper_closed(), 10.0)
                     } else if src_age > hb_timeout_ns {
@@ -468,7 +468,7 @@ fn run_robot(
                         } else {
                             eprintln!("hitch-servo: command source {source} silent for {} ms: stopping", src_age / 1_000_000);
                         }
-                        mode = Mode::Stopping { why: ExecReason::HeartbeatTimeout, home: Some(exec.start_pose()) };
+                        mode = Mode::Stopping { why: ExecReason::HeartbeatTimeout, home: Some(exec.start_joints()) };
                         phase = ExecPhase::Stopping;
                         Command::stop(st.gripper_closed(), 10.0)
                     } else if !advance {

@@ -192,10 +192,10 @@ impl Plan {
         Ok(plan)
     }
 
-    /// The way back after an action was stopped part-way (its source died): release the rope
-    /// where the arm stands, rise `hover_m` straight up (at most to `home`'s height, at least
-    /// where it is), then the free move to `home` (the observation pose the action started
-    /// from). Gripper open throughout.
+    /// The first part of the way back after an action was stopped part-way (its source died):
+    /// release the rope where the arm stands, then rise `hover_m` straight up (at most to
+    /// `home`'s height, at least where it is). Gripper open throughout. The move home follows
+    /// in joint space (`robot::Execution::recover`).
     pub fn recovery(start: DownPose, home: DownPose, p: &MotionParams) -> Result<Plan, PlanError> {
         let finite = start.p_m.iter().chain(&home.p_m).chain(&[start.yaw_rad, home.yaw_rad]).all(|v| v.is_finite());
         if !finite {
@@ -206,7 +206,6 @@ impl Plan {
         let mut plan = Plan::empty(start);
         plan.push(ExecPhase::Open, start, start, 1.0, false, p.open_s, p);
         plan.push(ExecPhase::Retreat, start, up, p.approach_speed_m_s, false, 0.0, p);
-        plan.push(ExecPhase::Return, up, home, p.free_speed_m_s, false, 0.0, p);
         Ok(plan)
     }
 
@@ -434,13 +433,11 @@ mod tests {
         let stopped = DownPose { p_m: [0.75, 0.05, 0.065], yaw_rad: 0.4 };
         let plan = Plan::recovery(stopped, start(), &p).unwrap();
         let phases: Vec<ExecPhase> = plan.segments().iter().map(|s| s.phase).collect();
-        assert_eq!(phases, [ExecPhase::Open, ExecPhase::Retreat, ExecPhase::Return]);
+        assert_eq!(phases, [ExecPhase::Open, ExecPhase::Retreat]);
         assert!(plan.segments().iter().all(|s| !s.gripper_closed), "the rope is released first and the jaws stay open");
         assert!(plan.segments()[0].duration_s >= p.open_s && plan.segments()[0].to == stopped, "opens where it stopped");
         let up = plan.segments()[1].to;
         assert!((up.p_m[2] - (0.065 + p.hover_m)).abs() < 1e-12 && up.p_m[0] == 0.75 && up.p_m[1] == 0.05, "straight up by hover_m: {up:?}");
-        let end = plan.sample(plan.total_s + 1.0);
-        assert!(end.done && end.pose == start(), "ends at the observation pose");
         // Stopped higher than home less hover: the rise is capped at home's height, never down.
         let high = DownPose { p_m: [0.7, 0.0, 0.70], yaw_rad: 0.0 };
         let plan = Plan::recovery(high, start(), &p).unwrap();

@@ -249,6 +249,12 @@ pub struct Execution {
     /// pointing-down); faded out over `fade_s` along a minimum-jerk profile (0 for an action).
     q_offset_rad: [f64; 6],
     fade_s: f64,
+    /// The joints the execution started from (for an action: the observation pose).
+    q_start_rad: [f64; 6],
+    /// A joint-space move that follows the plan (the recovery's way home): target joints, and
+    /// once started its start joints, duration and time.
+    tail_to_rad: Option<[f64; 6]>,
+    tail: Option<([f64; 6], [f64; 6], f64, f64)>,
     pub phase: ExecPhase,
     pub gripper_closed: bool,
 }
@@ -270,18 +276,27 @@ impl Execution {
             qd_cmd_rad_s: [0.0; 6],
             q_offset_rad: [0.0; 6],
             fade_s: 0.0,
+            q_start_rad: state.q_rad,
+            tail_to_rad: None,
+            tail: None,
             phase: ExecPhase::PreGrasp,
             gripper_closed: state.gripper_closed(),
         })
     }
 
-    /// The recovery after a stop part-way through an action ([`Plan::recovery`]): from the
-    /// arm's current pose (at rest) back to `home`, releasing the rope first.
-    pub fn recover(model: &UrModel, state: &RobotState, home: DownPose, p: &MotionParams) -> Result<Execution, LinkError> {
+    /// The recovery after a stop part-way through an action ([`Plan::recovery`]): release the
+    /// rope and rise where the arm stands, then a joint-space move to `home_q_rad` (the joints
+    /// the action started from, the observation pose): in joint space the wrist unwinds exactly
+    /// as far as it wound, whatever the yaw the action had reached.
+    pub fn recover(model: &UrModel, state: &RobotState, home_q_rad: [f64; 6], p: &MotionParams) -> Result<Execution, LinkError> {
+        if !home_q_rad.iter().chain(&state.q_rad).all(|v| v.is_finite()) {
+            return Err(LinkError::Plan(PlanError::NonFinite));
+        }
         // From the joints themselves (forward kinematics). A stop decelerates each joint on its
         // own, so the tool is left a little off pointing-down: the plan starts at the nearest
         // pointing-down pose, and the joints' offset from it fades out while the jaws open.
         let start = DownPose::from_iso(&model.fk(&state.q_rad));
+        let home = DownPose::from_iso(&model.fk(&home_q_rad));
         let q_down = model.ik_nearest(&start.iso(), &state.q_rad).map_err(|why| LinkError::Plan(PlanError::Unreachable { what: "stop", why }))?;
         let q_offset_rad: [f64; 6] = std::array::from_fn(|j| state.q_rad[j] - q_down[j]);
         let worst = q_offset_rad.iter().fold(0.0f64, |m, d| m.max(d.abs()));
@@ -291,12 +306,30 @@ impl Execution {
         let mut plan = Plan::recovery(start, home, p)?;
         plan.check_reachable(model, &q_down)?;
         plan.fit_to_joint_limits(model, &q_down, 0.002, 1.0)?;
-        Ok(Execution { plan, t_s: 0.0, q_cmd: q_down, qd_cmd_rad_s: [0.0; 6], q_offset_rad, fade_s: p.open_s, phase: ExecPhase::Open, gripper_closed: false })
+        model.check_limits(&home_q_rad).map_err(|_| LinkError::Plan(PlanError::Limits { what: "observation", why: TargetError::Limits }))?;
+        Ok(Execution {
+            plan,
+            t_s: 0.0,
+            q_cmd: q_down,
+            qd_cmd_rad_s: [0.0; 6],
+            q_offset_rad,
+            fade_s: p.open_s,
+            q_start_rad: state.q_rad,
+            tail_to_rad: Some(home_q_rad),
+            tail: None,
+            phase: ExecPhase::Open,
+            gripper_closed: false,
+        })
     }
 
     /// The TCP pose the plan starts from (for an action: the observation pose it returns to).
     pub fn start_pose(&self) -> DownPose {
         self.plan.segments().first().map_or(DownPose { p_m: [f64::NAN; 3], yaw_rad: f64::NAN }, |s| s.from)
+    }
+
+    /// The joints the execution started from (for an action: the observation pose).
+    pub fn start_joints(&self) -> [f64; 6] {
+        self.q_start_rad
     }
 
     pub fn total_s(&self) -> f64 {
@@ -308,7 +341,7 @@ impl Execution {
         self.t_s += dt_s;
         let s = self.plan.sample(self.t_s);
         if s.done {
-            return Ok(None);
+            return Ok(self.step_tail(model, dt_s));
         }
         // 1.2: the minimum-jerk profile stays within the joint speed and acceleration limits
         // with margin; a target beyond this is a planning error, never sent.
@@ -318,6 +351,32 @@ impl Execution {
         let fade = if self.fade_s > 0.0 { 1.0 - min_jerk(self.t_s / self.fade_s) } else { 0.0 };
         let q_rad: [f64; 6] = std::array::from_fn(|j| self.q_cmd[j] + fade * self.q_offset_rad[j]);
         Ok(Some(Command { cmd: reg::CMD_SERVO, q_rad, gripper_closed: s.gripper_closed, lookahead_s: 0.05, gain: 600.0, stop_decel_rad_s2: 4.0 }))
+    }
+
+    /// The joint-space move after the plan (if any): minimum jerk from where the plan ended to
+    /// the target joints, timed so that every joint peaks at half its speed and acceleration
+    /// limits (1.875·Δq/T and 5.774·Δq/T²). Gripper open.
+    fn step_tail(&mut self, model: &UrModel, dt_s: f64) -> Option<Command> {
+        if let Some(to) = self.tail_to_rad.take() {
+            let from = self.q_cmd;
+            let t = (0..6)
+                .map(|j| {
+                    let dq = (to[j] - from[j]).abs();
+                    (1.875 * dq / (0.5 * model.limits.qd_max_rad_s[j])).max((5.774 * dq / (0.5 * model.limits.qdd_max_rad_s2[j])).sqrt())
+                })
+                .fold(0.05f64, f64::max);
+            self.tail = Some((from, to, t, 0.0));
+        }
+        let (from, to, dur, t) = self.tail.as_mut()?;
+        *t += dt_s;
+        if *t > *dur {
+            return None;
+        }
+        let k = min_jerk(*t / *dur);
+        self.q_cmd = std::array::from_fn(|j| from[j] + k * (to[j] - from[j]));
+        self.phase = ExecPhase::Return;
+        self.gripper_closed = false;
+        Some(Command { cmd: reg::CMD_SERVO, q_rad: self.q_cmd, gripper_closed: false, lookahead_s: 0.05, gain: 600.0, stop_decel_rad_s2: 4.0 })
     }
 }
 
