@@ -247,6 +247,31 @@ enum Mode {
     Recovering { exec: robot::Execution },
 }
 
+/// One cycle of an execution (an action or a recovery).
+enum Stepped {
+    /// Send this (moving, or holding at the end until the arm is still).
+    Command(robot::Command),
+    /// The motion is complete and the arm still.
+    Still,
+    /// The next target failed the per-cycle checks: stop.
+    Failed,
+}
+
+fn step_execution(exec: &mut robot::Execution, model: &ur_kinematics::UrModel, dt_s: f64, st: &robot::RobotState, phase: &mut ExecPhase) -> Stepped {
+    match exec.step(model, dt_s) {
+        Ok(Some(c)) => {
+            *phase = exec.phase;
+            Stepped::Command(c)
+        }
+        Ok(None) if st.still() => Stepped::Still,
+        Ok(None) => {
+            *phase = ExecPhase::Settling;
+            Stepped::Command(robot::Command::hold(st.gripper_closed()))
+        }
+        Err(_) => Stepped::Failed,
+    }
+}
+
 /// Stops whose action nobody will follow up: the servo takes the arm home itself.
 fn recovers_after(why: ExecReason) -> bool {
     matches!(why, ExecReason::HeartbeatTimeout | ExecReason::SourceRestarted)
@@ -475,22 +500,16 @@ fn run_robot(
                         // No package this cycle: the controller has not moved on, nor do we.
                         last_cmd
                     } else {
-                        match exec.step(&model, dt_s) {
-                            Ok(Some(c)) => {
-                                phase = exec.phase;
-                                c
-                            }
-                            Ok(None) => {
-                                phase = ExecPhase::Settling;
-                                if st.still() {
-                                    last.outcome = ExecOutcome::Done;
-                                    last_completed = last.seq;
-                                    t_settled_ns = monotonic_ns();
-                                    mode = Mode::Idle;
-                                }
+                        match step_execution(exec, &model, dt_s, &st, &mut phase) {
+                            Stepped::Command(c) => c,
+                            Stepped::Still => {
+                                last.outcome = ExecOutcome::Done;
+                                last_completed = last.seq;
+                                t_settled_ns = monotonic_ns();
+                                mode = Mode::Idle;
                                 Command::hold(st.gripper_closed())
                             }
-                            Err(_) => {
+                            Stepped::Failed => {
                                 mode = Mode::Stopping { why: ExecReason::Unreachable, home: None };
                                 Command::stop(st.gripper_closed(), 10.0)
                             }
@@ -529,19 +548,13 @@ fn run_robot(
                     } else if !advance {
                         last_cmd
                     } else {
-                        match exec.step(&model, dt_s) {
-                            Ok(Some(c)) => {
-                                phase = exec.phase;
-                                c
-                            }
-                            Ok(None) => {
-                                phase = ExecPhase::Settling;
-                                if st.still() {
-                                    mode = Mode::Idle;
-                                }
+                        match step_execution(exec, &model, dt_s, &st, &mut phase) {
+                            Stepped::Command(c) => c,
+                            Stepped::Still => {
+                                mode = Mode::Idle;
                                 Command::hold(st.gripper_closed())
                             }
-                            Err(_) => {
+                            Stepped::Failed => {
                                 mode = Mode::Stopping { why: last.reason, home: None };
                                 Command::stop(st.gripper_closed(), 10.0)
                             }
