@@ -190,3 +190,28 @@ pub fn pick_place(g: &shared_types::SimGroundTruthV2) -> ([f32; 3], [f32; 3]) {
     let n = (d[0] * d[0] + d[1] * d[1]).sqrt();
     (pick, [pick[0] + 0.08 * d[0] / n, pick[1] + 0.08 * d[1] / n, pick[2]])
 }
+
+/// The `[sim]` section of a real-time process-set test: the default world's physics
+/// (configs/sim.toml: 0.5 m rope, stiff rope–rope contact, 100 iterations) with the rope's
+/// initial rest shape, seed 3, uncrossed, the simulated controller on `host`. In the soft world
+/// (the `[sim]` defaults: 1 m rope, soft contact at 15 iterations) the main-job test failed 2 of
+/// 6 real-time runs on an idle machine (physics diverged during the lay, or a lay retry led to a
+/// last chord without the nip).
+pub fn default_world_sim(host: &str) -> String {
+    format!(
+        r#"[sim]
+enabled = true
+realtime = true
+seed = 3
+bind_ip = "{host}"
+initial_state = "uncrossed"
+mujoco_plugin_dir = "{plugins}"
+rope_length_m = 0.5
+hole_height_m = 0.018
+rope_contact = "stiff"
+solver_iterations = 100
+rope_friction = 1.0
+"#,
+        plugins = concat!(env!("CARGO_MANIFEST_DIR"), "/../.native/mujoco_plugin"),
+    )
+}

@@ -34,25 +34,9 @@ lift_m = 0.004
 rtde_timeout_ms = 500
 heartbeat_timeout_ms = 1000
 
-[sim]
-enabled = true
-realtime = true
-seed = 3
-bind_ip = "{host}"
-initial_state = "uncrossed"
-mujoco_plugin_dir = "{plugins}"
-# The snug scenario (configs/sim.toml). In the soft world (the `[sim]` defaults: 1 m rope, soft
-# contact at 15 iterations) this test failed 2 of 6 real-time runs on an idle machine: physics
-# diverged during the lay (t = 11.3 s), or a lay retry led to a last chord without the nip. 100
-# episodes of the snug scenario had no divergence (bench/README.md).
-rope_length_m = 0.5
-hole_height_m = 0.018
-rope_contact = "stiff"
-solver_iterations = 100
-rope_friction = 1.0
-"#,
+{sim}"#,
         header = hitch_tests::config_header(dir, &domain.cfg),
-        plugins = concat!(env!("CARGO_MANIFEST_DIR"), "/../.native/mujoco_plugin"),
+        sim = hitch_tests::default_world_sim(host),
     );
     let p = dir.join("set.toml");
     std::fs::write(&p, text).unwrap();

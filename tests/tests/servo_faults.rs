@@ -97,7 +97,7 @@ fn servo_completes_an_action_and_stops_when_the_command_source_dies() {
     // 2. The source dies mid-action: kill it during the transport. A scheduling stall of this
     // shared VM can cut the RTDE link first (reported as RtdeLost); then the attempt is repeated.
     let mut attempts = 0;
-    let mut t_start_action2 = 0u64;
+    let mut t_start_action2: u64;
     let mut src = loop {
         attempts += 1;
         statuses.clear();

@@ -77,21 +77,9 @@ robot_host = "{host}"
 rtde_timeout_ms = 500
 heartbeat_timeout_ms = {HB_TIMEOUT_MS}
 
-[sim]
-enabled = true
-realtime = true
-seed = 3
-bind_ip = "{host}"
-initial_state = "uncrossed"
-mujoco_plugin_dir = "{plugins}"
-rope_length_m = 0.5
-hole_height_m = 0.018
-rope_contact = "stiff"
-solver_iterations = 100
-rope_friction = 1.0
-"#,
+{sim}"#,
         header = hitch_tests::config_header(dir, &domain.cfg),
-        plugins = repo().join(".native/mujoco_plugin").display(),
+        sim = hitch_tests::default_world_sim(host),
     );
     let p = dir.join("set.toml");
     std::fs::write(&p, text).unwrap();
