@@ -6,7 +6,7 @@
 //!
 //! Between actions the expert reads the ground-truth centreline and checks the phase took
 //! (the checker's diagram for the tuck); a phase that did not take is retried with a jittered
-//! target (`../shared/docs/hitch.md`, "Expert plan").
+//! target (docs/hitch.md, "Expert plan").
 
 use hitch_checker::{check_diagram, CheckParams, DiagramReport, Pole};
 use rt_config::rng::SplitMix64;

@@ -18,12 +18,11 @@
 
 use hitch_bus::testing::TestDomain;
 use hitch_bus::Bus;
-use hitch_tests::{bin, logs, terminate, Guard};
+use hitch_tests::{launch, logs, terminate, Guard};
 use rt_config::clock::monotonic_ns;
 use shared_types::{services, ActionV2, ExecOutcome, ExecPhase, ExecReason, ExecutionStatusV2, KeypointSetV2, ProcessId, SimGroundTruthV2};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Stdio};
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
@@ -153,20 +152,9 @@ fn kill_the_source_mid_action(source: &str, proc_name: &str, host: &str) {
         act: tap_bus.subscriber(services::ACTION).unwrap(),
         kp: tap_bus.subscriber(services::KEYPOINTS).unwrap(),
     };
-    let log = std::fs::File::create(tmp.path().join("up.log")).unwrap();
-    let mut up = Guard(
-        Command::new(bin("hitch"))
-            .args(["up", "--quiet", "--duration-s", "900", "--config"])
-            .arg(&cfg)
-            .arg("--run-dir")
-            .arg(&run_dir)
-            .stdin(Stdio::null())
-            .stdout(log.try_clone().unwrap())
-            .stderr(log)
-            .spawn()
-            .unwrap(),
-    );
-    let all_logs = || format!("{}\n{}", std::fs::read_to_string(tmp.path().join("up.log")).unwrap_or_default(), logs(&run_dir));
+    // `hitch up` until terminated, its own output beside the run directory.
+    let mut up = Guard(launch(&cfg, &run_dir));
+    let all_logs = || format!("{}\n{}", std::fs::read_to_string(run_dir.with_extension("log")).unwrap_or_default(), logs(&run_dir));
     let mut tap = Tap::default();
 
     // The observation pose: where the arm is when the servo first reports settled.
