@@ -14,16 +14,17 @@ test:
 setup:
 	./scripts/setup.sh
 
-## Benchmarks (release build; numbers depend on the machine, see bench/README.md). Installs the
-## perception peers (scripts/bench-requirements.txt; Open3D needs Debian's libusb-1.0-0).
+## The latency benchmark harness, full run (release build; bench/README.md): every stage beside
+## its peers into bench/results/<date>/ (results.json, .hdr, .hlog, plots, report.md), guarded
+## against bench/baseline.json. Installs the perception peers (scripts/bench-requirements.txt;
+## Open3D needs Debian's libusb-1.0-0).
+BENCH_OUT ?= bench/results/$(shell date -u +%Y-%m-%d)
 bench:
 	./scripts/setup.sh
 	command -v apt-get >/dev/null && (dpkg -s libusb-1.0-0 >/dev/null 2>&1 || apt-get install -y -q libusb-1.0-0) || true
 	.venv/bin/python -m pip install --quiet --disable-pip-version-check -r scripts/bench-requirements.txt
-	cargo build --release --locked -p hitch_bench
-	./target/release/bench-bus-latency
-	./target/release/bench-perception
-	./target/release/bench-sim
+	cargo build --release --locked --workspace --bins
+	IOX2_LOG_LEVEL=Error ./target/release/hitch bench --out $(BENCH_OUT)
 
 ## Train the default policy (training/configs/d.toml) on demonstrations (DATA: `hitch demos`
 ## directories or a compact .npz) and ship it: models/robohitch.onnx, .pt, .json (card), _loss.png.

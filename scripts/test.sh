@@ -9,3 +9,7 @@ cargo build --locked --workspace --bins
 cargo test --locked --workspace
 # The policy's training package: model properties, ONNX parity, a tiny training run (training/tests).
 .venv/bin/python -m pytest -q -p no:cacheprovider training/tests
+# The benchmark harness's short run (bench/README.md): ours and a peer for every stage family,
+# guarded against bench/baseline.json; release, because the ratios guard the optimised code.
+cargo build --locked --release -p hitch -p hitch_bench
+./target/release/hitch bench --quick --out target/bench-quick

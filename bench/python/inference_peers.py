@@ -6,6 +6,7 @@ eager (1 thread) on the same model and the same observation. Prints JSON: peer -
 """
 import argparse
 import json
+import os
 import sys
 import time
 
@@ -19,7 +20,12 @@ def main():
     ap.add_argument("--observation", required=True)
     ap.add_argument("--reps", type=int, default=200)
     ap.add_argument("--warmup", type=int, default=10)
+    ap.add_argument("--cpu", type=int, default=1, help="the CPU ours runs on")
     a = ap.parse_args()
+    try:
+        os.sched_setaffinity(0, {a.cpu})
+    except OSError:
+        pass
     z = np.load(a.observation)
     feed = {"rgb": z["rgb"][None], "keypoints": z["keypoints"][None].astype(np.float32), "keypoint_uv": z["keypoint_pixels"][None].astype(np.float32)}
     out = {}

@@ -2,7 +2,7 @@
 """Times peer implementations on one cloud, one thread: scikit-learn DBSCAN and KMeans, the PyPI
 `dbscan` package (Wang–Gu–Shun grid method) and Open3D `cluster_dbscan`. Prints JSON with the
 per-repetition times in ns. Thread limits (OMP_NUM_THREADS=1, …) are set by the caller before
-numpy loads; this script also pins itself to one CPU.
+numpy loads; this script also pins itself to the CPU ours ran on (--cpu).
 
 K-means is timed per cluster on the caller's DBSCAN labels and keypoint allocation, with the same
 number of k-means++ restarts as the caller uses.
@@ -16,6 +16,7 @@ import numpy as np
 
 
 def timed(fn, reps):
+    fn()  # warm-up (first-call imports and allocations), not timed
     out = []
     for _ in range(reps):
         t = time.perf_counter_ns()
@@ -33,9 +34,10 @@ def main():
     ap.add_argument("--labels", help="our DBSCAN labels (for the K-means comparison)")
     ap.add_argument("--kmeans", default="", help="cluster:k,cluster:k,…")
     ap.add_argument("--n-init", type=int, default=10)
+    ap.add_argument("--cpu", type=int, default=1, help="the CPU ours runs on")
     a = ap.parse_args()
     try:
-        os.sched_setaffinity(0, {0})
+        os.sched_setaffinity(0, {a.cpu})
     except OSError:
         pass
     P = np.load(a.cloud)

@@ -1,5 +1,5 @@
 use super::*;
-use shared_types::{services, HeartbeatV2, KeypointSetV2, MsgHeader, RgbdFrameV2, Text64};
+use shared_types::{services, HeartbeatV3, KeypointSetV2, MsgHeader, RgbdFrameV2, Text64};
 use std::time::Instant;
 
 /// Domain first: locals drop in reverse order, so the bus goes before its domain is removed.
@@ -12,8 +12,8 @@ fn bus(tag: &str) -> (testing::TestDomain, Bus) {
 #[test]
 fn publish_stamps_header_and_subscriber_sees_it() {
     let (_domain, bus) = bus("ps");
-    let sub = bus.subscriber::<HeartbeatV2>(services::HEARTBEAT).unwrap();
-    let mut publ = bus.publisher::<HeartbeatV2>(services::HEARTBEAT).unwrap();
+    let sub = bus.subscriber::<HeartbeatV3>(services::HEARTBEAT).unwrap();
+    let mut publ = bus.publisher::<HeartbeatV3>(services::HEARTBEAT).unwrap();
     for i in 0..3u64 {
         let before = monotonic_ns();
         let seq = publ
@@ -78,10 +78,10 @@ fn big_frame_round_trips_in_place() {
 fn wait_wakes_on_publish_from_another_thread() {
     let (domain, bus) = bus("wk");
     let cfg = domain.cfg.clone();
-    let sub = bus.subscriber::<HeartbeatV2>(services::HEARTBEAT).unwrap();
+    let sub = bus.subscriber::<HeartbeatV3>(services::HEARTBEAT).unwrap();
     let t = std::thread::spawn(move || {
         let bus2 = Bus::open(&cfg, "test-pub", ProcessId::Tool).unwrap();
-        let mut p = bus2.publisher::<HeartbeatV2>(services::HEARTBEAT).unwrap();
+        let mut p = bus2.publisher::<HeartbeatV3>(services::HEARTBEAT).unwrap();
         std::thread::sleep(Duration::from_millis(100));
         p.publish(|m| m.pid = 9).unwrap();
         std::thread::sleep(Duration::from_millis(200));
@@ -133,8 +133,8 @@ fn opening_a_topic_with_another_version_names_both() {
 fn isolated_configs_do_not_see_each_other() {
     let (_domain, a) = bus("ia");
     let (_domain_b, b) = bus("ib");
-    let sub_b = b.subscriber::<HeartbeatV2>(services::HEARTBEAT).unwrap();
-    let mut pub_a = a.publisher::<HeartbeatV2>(services::HEARTBEAT).unwrap();
+    let sub_b = b.subscriber::<HeartbeatV3>(services::HEARTBEAT).unwrap();
+    let mut pub_a = a.publisher::<HeartbeatV3>(services::HEARTBEAT).unwrap();
     pub_a.publish(|m| m.pid = 1).unwrap();
     assert!(sub_b.receive().unwrap().is_none());
 }
@@ -146,7 +146,7 @@ fn bad_settings_are_clear_errors() {
     let e = Bus::open(&cfg, "x", ProcessId::Tool).unwrap_err().to_string();
     assert!(e.contains("bus.prefix"), "{e}");
     let (_domain, bus) = bus("bn");
-    let e = bus.subscriber::<HeartbeatV2>("").unwrap_err().to_string();
+    let e = bus.subscriber::<HeartbeatV3>("").unwrap_err().to_string();
     assert!(e.contains("invalid topic name"), "{e}");
 }
 
@@ -156,8 +156,8 @@ fn a_finished_domain_leaves_no_files() {
     let cfg = domain.cfg.clone();
     {
         let bus = Bus::open(&cfg, "domain-node", ProcessId::Tool).unwrap();
-        let _sub = bus.subscriber::<HeartbeatV2>(services::HEARTBEAT).unwrap();
-        let mut p = bus.publisher::<HeartbeatV2>(services::HEARTBEAT).unwrap();
+        let _sub = bus.subscriber::<HeartbeatV3>(services::HEARTBEAT).unwrap();
+        let mut p = bus.publisher::<HeartbeatV3>(services::HEARTBEAT).unwrap();
         p.publish(|m| m.pid = 1).unwrap();
         assert_eq!(domain_nodes(&cfg).unwrap(), (1, 0));
         assert!(!domain_files(&cfg).is_empty());

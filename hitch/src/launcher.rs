@@ -12,7 +12,7 @@ use anyhow::{bail, Context as _};
 use hitch_bus::{request_shutdown, shutdown_requested, Bus};
 use rt_config::{Config, RestartPolicy, PROCESS_NAMES};
 use serde::Serialize;
-use shared_types::{services, HealthState, HeartbeatV2, ProcessId};
+use shared_types::{services, HealthState, HeartbeatV3, ProcessId};
 use std::collections::BTreeMap;
 use std::fs::OpenOptions;
 use std::path::{Path, PathBuf};
@@ -326,7 +326,7 @@ pub fn up(opts: &UpOptions) -> anyhow::Result<UpOutcome> {
     let (config, config_abs) = effective_config(&opts.config_path, opts.action_source, &opts.sets, &run_dir)?;
     std::fs::create_dir_all(run_dir.join("logs"))?;
     let bus = Bus::open(&config.bus, &format!("hitch-launcher-{}", std::process::id()), ProcessId::Launcher)?;
-    let heartbeats = bus.subscriber::<HeartbeatV2>(services::HEARTBEAT)?;
+    let heartbeats = bus.subscriber::<HeartbeatV3>(services::HEARTBEAT)?;
     let mut own_heartbeat = hitch_runtime::Heartbeat::new(&bus, config.run.heartbeat_period_ms * 1_000_000)?;
     own_heartbeat.set(HealthState::Ok, "supervising");
 

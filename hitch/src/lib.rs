@@ -6,7 +6,7 @@ pub mod policy_cli;
 use anyhow::{bail, Context as _};
 use hitch_bus::{shutdown_requested, Bus};
 use rt_config::Config;
-use shared_types::{services, HealthState, HeartbeatV2, ProcessId, RgbdFrameV2};
+use shared_types::{services, HealthState, HeartbeatV3, ProcessId, RgbdFrameV2};
 use std::collections::BTreeMap;
 use std::path::Path;
 use std::time::{Duration, Instant};
@@ -23,10 +23,10 @@ pub fn latency_report(run_dir: &Path) -> anyhow::Result<String> {
 /// `hitch status`: listens to the heartbeats of the process set named by `config`.
 pub fn status(config: &Config) -> anyhow::Result<(String, bool)> {
     let bus = Bus::open(&config.bus, &format!("hitch-status-{}", std::process::id()), ProcessId::Tool)?;
-    let sub = bus.subscriber::<HeartbeatV2>(services::HEARTBEAT)?;
+    let sub = bus.subscriber::<HeartbeatV3>(services::HEARTBEAT)?;
     let listen = Duration::from_millis((config.run.heartbeat_period_ms * 3).max(500));
     let start = Instant::now();
-    let mut seen: BTreeMap<ProcessId, (HealthState, String, u32, u64, u64, u64)> = BTreeMap::new();
+    let mut seen: BTreeMap<ProcessId, (HealthState, String, u32, u64, u64, u64, u64)> = BTreeMap::new();
     while start.elapsed() < listen && !shutdown_requested() {
         sub.wait(Duration::from_millis(50))?;
         while let Some(hb) = sub.receive()? {
@@ -39,6 +39,7 @@ pub fn status(config: &Config) -> anyhow::Result<(String, bool)> {
                     hb.inputs_received,
                     hb.outputs_published,
                     hb.errors,
+                    hb.deadline_misses,
                 ),
             );
         }
@@ -51,15 +52,16 @@ pub fn status(config: &Config) -> anyhow::Result<(String, bool)> {
             config.bus.root_path.display()
         ));
     }
-    for (id, (state, detail, pid, inp, outp, err)) in &seen {
+    for (id, (state, detail, pid, inp, outp, err, misses)) in &seen {
         out.push_str(&format!(
-            "{:<11} pid {:<7} {:<16} in {:<7} out {:<7} errors {:<5} {}\n",
+            "{:<11} pid {:<7} {:<16} in {:<7} out {:<7} errors {:<5} over budget {:<5} {}\n",
             id.name(),
             pid,
             state.name(),
             inp,
             outp,
             err,
+            misses,
             detail
         ));
     }

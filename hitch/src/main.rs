@@ -56,6 +56,23 @@ enum Cmd {
         #[arg(long = "set", value_name = "KEY=VALUE")]
         sets: Vec<String>,
     },
+    /// The latency benchmark harness (the `hitch-bench` binary beside this one): every stage
+    /// beside its peers into DIR (results.json, .hdr, .hlog, plots, report.md), guarded against
+    /// bench/baseline.json. `hitch bench --help` for its options.
+    #[command(disable_help_flag = true)]
+    Bench {
+        #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
+        args: Vec<String>,
+    },
+    /// The visual log of a run directory: a Rerun `.rrd` (scripts/rerun_log.py on the pinned
+    /// rerun-sdk) with every decision's RGB, depth, cloud, keypoints, action and latency on one
+    /// timeline, and the run's latency summary.
+    Rerun {
+        run_dir: PathBuf,
+        /// Default: RUN_DIR/run.rrd.
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
     /// Health of a running process set (from its heartbeats).
     Status {
         #[arg(long, default_value = "configs/sim.toml")]
@@ -352,6 +369,36 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 (true, Some(false)) => ExitCode::from(3),
                 _ => ExitCode::SUCCESS,
             })
+        }
+        Cmd::Bench { args } => {
+            use std::os::unix::process::CommandExt as _;
+            let exe = std::env::current_exe()?.with_file_name("hitch-bench");
+            let err = std::process::Command::new(&exe).args(&args).exec();
+            anyhow::bail!("cannot run {} ({err}); it is built with `cargo build --release -p hitch_bench`", exe.display());
+        }
+        Cmd::Rerun { run_dir, out } => {
+            anyhow::ensure!(run_dir.is_dir(), "{} is not a run directory", run_dir.display());
+            let script = ["scripts/rerun_log.py", "../../scripts/rerun_log.py"]
+                .iter()
+                .filter_map(|p| if p.starts_with("..") { std::env::current_exe().ok().and_then(|e| e.parent().map(|d| d.join(p))) } else { Some(PathBuf::from(p)) })
+                .find(|p| p.is_file())
+                .context("scripts/rerun_log.py not found (run from the repository root)")?;
+            let root = script.parent().and_then(|p| p.parent()).map(PathBuf::from).unwrap_or_default();
+            let python = root.join(".venv/bin/python");
+            let mut cmd = std::process::Command::new(&python);
+            cmd.arg(&script).arg(&run_dir);
+            if let Some(o) = &out {
+                cmd.arg("--out").arg(o);
+            }
+            // The latency summary, when the run has histograms.
+            let tmp = tempfile::NamedTempFile::new()?;
+            if let Ok(report) = hitch::latency_report(&run_dir) {
+                std::fs::write(tmp.path(), report)?;
+                cmd.arg("--latency-report").arg(tmp.path());
+            }
+            let st = cmd.status().with_context(|| format!("running {} (scripts/setup.sh installs rerun-sdk)", python.display()))?;
+            anyhow::ensure!(st.success(), "{} failed ({st})", script.display());
+            Ok(ExitCode::SUCCESS)
         }
         Cmd::Status { config } => {
             let cfg = Config::load(&config)?;

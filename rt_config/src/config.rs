@@ -260,6 +260,9 @@ pub struct PerceptionConfig {
     pub kmeans_max_iter: usize,
     /// Neighbourhood radius of the SVD grasp axis, m.
     pub svd_radius_m: f64,
+    /// Time budget of one frame (segmentation to keypoints published), ms: a frame over it is
+    /// a deadline miss (counted in the heartbeat, `hitch status` and the latency summary).
+    pub budget_ms: f64,
     pub rt: RtConfig,
     pub restart: Option<RestartPolicy>,
 }
@@ -286,6 +289,7 @@ impl Default for PerceptionConfig {
             kmeans_n_init: 10,
             kmeans_max_iter: 300,
             svd_radius_m: 0.01,
+            budget_ms: 30.0,
             rt: RtConfig::default(),
             restart: None,
         }
@@ -379,6 +383,10 @@ pub struct InferenceConfig {
     /// An action with no outcome from the servo within this long ends the episode.
     #[serde(default = "default_inference_action_timeout_ms")]
     pub action_timeout_ms: u64,
+    /// Time budget of one decision (the model's forward pass and decoding), ms: a decision over
+    /// it is a deadline miss (counted in the heartbeat, `hitch status` and the latency summary).
+    #[serde(default = "default_inference_budget_ms")]
+    pub budget_ms: f64,
     #[serde(default)]
     pub rt: RtConfig,
     pub restart: Option<RestartPolicy>,
@@ -399,6 +407,9 @@ fn default_inference_max_actions() -> u32 {
 fn default_inference_settle_ms() -> u64 {
     500
 }
+fn default_inference_budget_ms() -> f64 {
+    50.0
+}
 fn default_inference_action_timeout_ms() -> u64 {
     120_000
 }
@@ -413,6 +424,7 @@ impl Default for InferenceConfig {
             max_actions: default_inference_max_actions(),
             settle_ms: default_inference_settle_ms(),
             action_timeout_ms: default_inference_action_timeout_ms(),
+            budget_ms: default_inference_budget_ms(),
             rt: RtConfig::default(),
             restart: None,
         }
@@ -822,6 +834,9 @@ impl Config {
         if !(pc.svd_radius_m.is_finite() && (0.001..=0.1).contains(&pc.svd_radius_m)) {
             return err("perception.svd_radius_m", format!("{} is outside 0.001..=0.1", pc.svd_radius_m));
         }
+        if !(pc.budget_ms.is_finite() && pc.budget_ms > 0.0 && pc.budget_ms <= 10_000.0) {
+            return err("perception.budget_ms", format!("{} is outside (0, 10000]", pc.budget_ms));
+        }
         if let Some(r) = &self.perception.restart {
             check_restart("perception.restart", r)?;
         }
@@ -835,6 +850,9 @@ impl Config {
         in_range("inference.max_actions", i.max_actions as u64, 1, 100)?;
         in_range("inference.settle_ms", i.settle_ms, 0, 10_000)?;
         in_range("inference.action_timeout_ms", i.action_timeout_ms, 1_000, 600_000)?;
+        if !(i.budget_ms.is_finite() && i.budget_ms > 0.0 && i.budget_ms <= 10_000.0) {
+            return err("inference.budget_ms", format!("{} is outside (0, 10000]", i.budget_ms));
+        }
 
         let pol = &self.policy;
         in_range("policy.rotation_bins", pol.rotation_bins as u64, 3, 181)?;

@@ -11,7 +11,7 @@ use hitch_bus::{Bus, Publisher};
 use hitch_telemetry::StageHistograms;
 use rt_config::clock::monotonic_ns;
 use rt_config::{Config, RtConfig};
-use shared_types::{services, HealthState, HeartbeatV2, ProcessId, Text64};
+use shared_types::{services, HealthState, HeartbeatV3, ProcessId, Text64};
 use std::path::PathBuf;
 use std::process::ExitCode;
 
@@ -100,7 +100,7 @@ impl Every {
 
 /// A process's heartbeat: state, detail and counters, published every period.
 pub struct Heartbeat {
-    publisher: Publisher<HeartbeatV2>,
+    publisher: Publisher<HeartbeatV3>,
     every: Every,
     pub state: HealthState,
     pub detail: Text64,
@@ -108,12 +108,13 @@ pub struct Heartbeat {
     pub outputs_published: u64,
     pub errors: u64,
     pub last_input_seq: u64,
+    pub deadline_misses: u64,
 }
 
 impl Heartbeat {
     pub fn new(bus: &Bus, period_ns: u64) -> anyhow::Result<Heartbeat> {
         Ok(Heartbeat {
-            publisher: bus.publisher::<HeartbeatV2>(services::HEARTBEAT)?,
+            publisher: bus.publisher::<HeartbeatV3>(services::HEARTBEAT)?,
             every: Every::new(period_ns),
             state: HealthState::Starting,
             detail: Text64::default(),
@@ -121,6 +122,7 @@ impl Heartbeat {
             outputs_published: 0,
             errors: 0,
             last_input_seq: 0,
+            deadline_misses: 0,
         })
     }
 
@@ -139,7 +141,7 @@ impl Heartbeat {
 
     pub fn send_now(&mut self) -> Result<(), hitch_bus::PublishError> {
         let (state, detail) = (self.state as u32, self.detail);
-        let (i, o, e, l) = (self.inputs_received, self.outputs_published, self.errors, self.last_input_seq);
+        let (i, o, e, l, d) = (self.inputs_received, self.outputs_published, self.errors, self.last_input_seq, self.deadline_misses);
         self.publisher.publish(|m| {
             m.header.t_capture_ns = monotonic_ns();
             m.pid = std::process::id();
@@ -149,6 +151,7 @@ impl Heartbeat {
             m.outputs_published = o;
             m.errors = e;
             m.last_input_seq = l;
+            m.deadline_misses = d;
         })?;
         Ok(())
     }

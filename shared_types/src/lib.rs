@@ -24,7 +24,7 @@ mod text;
 pub use text::Text64;
 
 /// Schema version carried in every header; bump together with the `V<n>` type names.
-pub const SCHEMA_VERSION: u32 = 2;
+pub const SCHEMA_VERSION: u32 = 3;
 
 /// Image geometry of every RGB-D frame on the bus (the paper's 640×480).
 pub const IMAGE_WIDTH_PX: usize = 640;
@@ -673,7 +673,7 @@ pub struct ExecutionStatusV2 {
 }
 impl_message!(ExecutionStatusV2, "robohitch.ExecutionStatusV2", buffer = 16, publishers = 1);
 
-/// Health of a process. Travels as `u32` in [`HeartbeatV2::state`].
+/// Health of a process. Travels as `u32` in [`HeartbeatV3::state`].
 #[repr(u32)]
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum HealthState {
@@ -721,8 +721,8 @@ impl HealthState {
 /// Topic `robohitch/health/heartbeat`: every process publishes one at `heartbeat_period_ms`.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, ZeroCopySend)]
-#[type_name("robohitch.HeartbeatV2")]
-pub struct HeartbeatV2 {
+#[type_name("robohitch.HeartbeatV3")]
+pub struct HeartbeatV3 {
     /// `t_capture_ns` = `t_publish_ns` (a heartbeat is its own observation).
     pub header: MsgHeader,
     pub pid: u32,
@@ -733,9 +733,12 @@ pub struct HeartbeatV2 {
     pub errors: u64,
     /// Seq of the last input handled (0 = none).
     pub last_input_seq: u64,
+    /// Frames over the stage's budget since this process started (`perception.budget_ms`,
+    /// `inference.budget_ms`; 0 where a process has none).
+    pub deadline_misses: u64,
     pub detail: Text64,
 }
-impl_message!(HeartbeatV2, "robohitch.HeartbeatV2", buffer = 32, publishers = 16);
+impl_message!(HeartbeatV3, "robohitch.HeartbeatV3", buffer = 32, publishers = 16);
 
 #[cfg(test)]
 mod tests {
@@ -753,7 +756,7 @@ mod tests {
         assert_eq!(type_name_of::<ActionV2>(), ActionV2::TYPE_NAME);
         assert_eq!(type_name_of::<RobotStateV2>(), RobotStateV2::TYPE_NAME);
         assert_eq!(type_name_of::<ExecutionStatusV2>(), ExecutionStatusV2::TYPE_NAME);
-        assert_eq!(type_name_of::<HeartbeatV2>(), HeartbeatV2::TYPE_NAME);
+        assert_eq!(type_name_of::<HeartbeatV3>(), HeartbeatV3::TYPE_NAME);
         assert_eq!(type_name_of::<SimGroundTruthV2>(), SimGroundTruthV2::TYPE_NAME);
     }
 

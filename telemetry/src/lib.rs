@@ -17,7 +17,12 @@ use thiserror::Error;
 /// Highest value tracked: 100 s in ns (anything larger saturates).
 const MAX_NS: u64 = 100_000_000_000;
 const SIGFIG: u8 = 3;
-const EXT: &str = "hgrm";
+const EXT: &str = "hdr";
+
+/// Prefix of the stage a [`Deadline`] records its overruns in (`over_budget_<checked stage>`):
+/// one sample per frame over budget, valued at the overrun (ns beyond the budget). Its count is
+/// the number of misses, merged across restarts like every other stage.
+pub const OVER_BUDGET: &str = "over_budget_";
 
 #[derive(Debug, Error)]
 pub enum TelemetryError {
@@ -150,6 +155,38 @@ impl StageHistograms {
     pub fn reset(&mut self) {
         for (_, h) in &mut self.stages {
             h.reset();
+        }
+    }
+}
+
+/// A stage's time budget: a frame over budget is counted and its overrun recorded in the
+/// [`OVER_BUDGET`] stage (so the latency summary lists the misses). Allocation-free.
+#[derive(Debug, Clone, Copy)]
+pub struct Deadline {
+    pub budget_ns: u64,
+    over: StageId,
+    /// Frames over budget since start.
+    pub misses: u64,
+    /// Frames checked since start.
+    pub checked: u64,
+}
+
+impl Deadline {
+    /// The budget of the stage named `checked` (whose own histogram the caller records).
+    pub fn new(hist: &mut StageHistograms, checked: &str, budget_ns: u64) -> Result<Deadline, TelemetryError> {
+        Ok(Deadline { budget_ns, over: hist.stage(&format!("{OVER_BUDGET}{checked}"))?, misses: 0, checked: 0 })
+    }
+
+    /// Checks one frame's time; true when it was over budget.
+    #[inline]
+    pub fn check(&mut self, hist: &mut StageHistograms, ns: u64) -> bool {
+        self.checked += 1;
+        if ns > self.budget_ns {
+            self.misses += 1;
+            hist.record(self.over, ns - self.budget_ns);
+            true
+        } else {
+            false
         }
     }
 }
@@ -323,7 +360,27 @@ pub fn rows(merged: &Merged) -> Vec<Row> {
         .collect()
 }
 
-/// The table `hitch latency` prints.
+/// The deadline lines of the latency summary: every process stage with budget misses, against
+/// the checked stage's count. Empty when nothing missed its budget.
+pub fn format_deadlines(merged: &Merged) -> String {
+    let mut out = String::new();
+    for ((process, stage), h) in merged {
+        let Some(checked) = stage.strip_prefix(OVER_BUDGET) else { continue };
+        if h.is_empty() {
+            continue;
+        }
+        let frames = merged.get(&(process.clone(), checked.to_string())).map_or(0, |t| t.len());
+        out.push_str(&format!(
+            "deadline misses: {process} {checked}: {} of {frames} over budget (overrun p50 {}, max {})\n",
+            h.len(),
+            fmt_ns(h.value_at_quantile(0.5)),
+            fmt_ns(h.max())
+        ));
+    }
+    out
+}
+
+/// The table `hitch latency` prints, then the deadline misses.
 pub fn format_report(merged: &Merged) -> String {
     let mut out = format!(
         "{:<11} {:<16} {:>8} {:>10} {:>10} {:>10} {:>10} {:>10}\n",
@@ -342,6 +399,7 @@ pub fn format_report(merged: &Merged) -> String {
             fmt_ns(r.max_ns)
         ));
     }
+    out.push_str(&format_deadlines(merged));
     out
 }
 
@@ -397,10 +455,10 @@ mod tests {
         assert!(a.stage("").is_err());
         assert_eq!(a.stage("ok").unwrap(), a.stage("ok").unwrap());
         let dir = tempfile::tempdir().unwrap();
-        fs::write(dir.path().join("garbage.hgrm"), b"nope").unwrap();
+        fs::write(dir.path().join("garbage.hdr"), b"nope").unwrap();
         assert!(matches!(merge_dir(dir.path()), Err(TelemetryError::BadName { .. })));
-        fs::write(dir.path().join("garbage.hgrm"), b"").unwrap();
-        fs::rename(dir.path().join("garbage.hgrm"), dir.path().join("p.1.s.hgrm")).unwrap();
+        fs::write(dir.path().join("garbage.hdr"), b"").unwrap();
+        fs::rename(dir.path().join("garbage.hdr"), dir.path().join("p.1.s.hdr")).unwrap();
         assert!(matches!(merge_dir(dir.path()), Err(TelemetryError::Read { .. })));
     }
 

@@ -1,13 +1,15 @@
 //! The launcher starts the real binaries on an isolated iceoryx2 domain; a recorded sequence
 //! flows capture → perception → inference → servo; a tap on the bus checks that every hop carries
 //! the sequence number and capture time of the frame it came from; SIGTERM stops everything
-//! within 2 s and leaves nothing in shared memory.
+//! within 2 s and leaves nothing in shared memory. Perception's frame budget is set below its
+//! frame time, so every frame is a deadline miss: counted in its heartbeat, shown by `hitch
+//! status` and listed in the latency summary.
 
 use hitch_bus::testing::TestDomain;
 use hitch_bus::Bus;
 use hitch_tests::{bin, launch, logs, terminate, write_config};
 use shared_types::{
-    services, ActionStatus, ActionV2, ExecOutcome, ExecReason, ExecutionStatusV2, HeartbeatV2, KeypointSetV2,
+    services, ActionStatus, ActionV2, ExecOutcome, ExecReason, ExecutionStatusV2, HeartbeatV3, KeypointSetV2,
     KeypointStatus, ProcessId, RgbdFrameV2, RopeCloudHeaderV2, RopePointV2,
 };
 use std::collections::{BTreeMap, BTreeSet};
@@ -20,7 +22,8 @@ fn recorded_sequence_flows_through_every_process_and_shuts_down_cleanly() {
     let tmp = tempfile::tempdir().unwrap();
     let rec = tmp.path().join("rec");
     hitch_capture::synthetic::write_recording(&rec, 8, 7, 30.0).unwrap();
-    let config = write_config(tmp.path(), &domain.cfg, &rec, 20.0, "\n[perception]\npublish_cloud = true\n");
+    // 1 µs: below any frame's time (segmentation alone takes ≥ 100 µs).
+    let config = write_config(tmp.path(), &domain.cfg, &rec, 20.0, "\n[perception]\npublish_cloud = true\nbudget_ms = 0.001\n");
     let run_dir = tmp.path().join("run");
 
     // The tap subscribes before the set starts, so it sees every message from the first one.
@@ -29,7 +32,7 @@ fn recorded_sequence_flows_through_every_process_and_shuts_down_cleanly() {
     let kp_sub = tap.subscriber::<KeypointSetV2>(services::KEYPOINTS).unwrap();
     let act_sub = tap.subscriber::<ActionV2>(services::ACTION).unwrap();
     let exec_sub = tap.subscriber::<ExecutionStatusV2>(services::EXEC_STATUS).unwrap();
-    let hb_sub = tap.subscriber::<HeartbeatV2>(services::HEARTBEAT).unwrap();
+    let hb_sub = tap.subscriber::<HeartbeatV3>(services::HEARTBEAT).unwrap();
     let cloud_sub = tap.slice_subscriber::<RopePointV2, RopeCloudHeaderV2>(services::ROPE_CLOUD).unwrap();
 
     let mut up = launch(&config, &run_dir);
@@ -41,6 +44,7 @@ fn recorded_sequence_flows_through_every_process_and_shuts_down_cleanly() {
     let mut acts: BTreeMap<u64, (u64, u64, u64)> = BTreeMap::new(); // action seq → (kp seq, frame seq, t)
     let mut answered: BTreeMap<u64, (u64, u64)> = BTreeMap::new(); // action seq → (frame seq, t)
     let mut heartbeats: BTreeSet<ProcessId> = BTreeSet::new();
+    let mut misses: BTreeMap<ProcessId, u64> = BTreeMap::new();
     let start = Instant::now();
     while start.elapsed() < Duration::from_secs(20) && (answered.len() < 12 || heartbeats.len() < 5) {
         std::thread::sleep(Duration::from_millis(3));
@@ -77,6 +81,7 @@ fn recorded_sequence_flows_through_every_process_and_shuts_down_cleanly() {
         }
         while let Some(h) = hb_sub.receive().unwrap() {
             heartbeats.insert(h.header.source_id());
+            misses.insert(h.header.source_id(), h.deadline_misses);
         }
         if let Ok(Some(st)) = up.try_wait() {
             panic!("hitch up exited early with {st}\n{}", logs(&run_dir));
@@ -120,6 +125,16 @@ fn recorded_sequence_flows_through_every_process_and_shuts_down_cleanly() {
         assert!(text.contains(p), "status lacks {p}:\n{text}");
     }
     assert!(text.contains("no model") && text.contains("no robot"), "{text}");
+    // The provoked deadline misses: in perception's heartbeat and its status line, nowhere else.
+    assert!(misses[&ProcessId::Perception] > 0, "{misses:?}");
+    assert_eq!(misses[&ProcessId::Inference], 0, "{misses:?}");
+    let over = |p: &str| -> u64 {
+        let line = text.lines().find(|l| l.starts_with(p)).unwrap_or_else(|| panic!("no {p} line:\n{text}"));
+        let at = line.find("over budget").unwrap_or_else(|| panic!("{line}"));
+        line[at + "over budget".len()..].split_whitespace().next().unwrap().parse().unwrap()
+    };
+    assert!(over("perception") > 0, "{text}");
+    assert_eq!(over("capture"), 0, "{text}");
 
     // Nothing of the test may hold the domain open: drop the tap, then stop the set.
     drop((frames_sub, kp_sub, act_sub, exec_sub, hb_sub, cloud_sub, tap));
@@ -161,6 +176,12 @@ fn recorded_sequence_flows_through_every_process_and_shuts_down_cleanly() {
         assert!(count > 0, "{line}");
     }
 
+    // Every perception frame missed its 1 µs budget, and the summary says so.
+    let frames_total: u64 = report.lines().find(|l| l.split_whitespace().take(2).eq(["perception", "total"])).unwrap().split_whitespace().nth(2).unwrap().parse().unwrap();
+    let miss_line = report.lines().find(|l| l.starts_with("deadline misses: perception total:")).unwrap_or_else(|| panic!("no deadline line in\n{report}"));
+    assert!(miss_line.contains(&format!(": {frames_total} of {frames_total} over budget")), "{miss_line} ({frames_total} frames)");
+    assert!(!report.contains("deadline misses: inference"), "{report}");
+
     // The launcher's final status: four processes, none restarted.
     let st: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(run_dir.join("status.json")).unwrap()).unwrap();
@@ -178,7 +199,7 @@ fn a_killed_process_is_restarted_by_the_policy_and_the_flow_resumes() {
     let config = write_config(tmp.path(), &domain.cfg, &rec, 20.0, "");
     let run_dir = tmp.path().join("run");
     let tap = Bus::open(&domain.cfg, "rst-tap", ProcessId::Tool).unwrap();
-    let hb = tap.subscriber::<HeartbeatV2>(services::HEARTBEAT).unwrap();
+    let hb = tap.subscriber::<HeartbeatV3>(services::HEARTBEAT).unwrap();
     let kp = tap.subscriber::<KeypointSetV2>(services::KEYPOINTS).unwrap();
     let mut up = launch(&config, &run_dir);
 

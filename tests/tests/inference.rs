@@ -17,7 +17,7 @@ use hitch_bus::Bus;
 use hitch_npy::npz::read_member;
 use hitch_tests::{bin, config_header};
 use rt_config::clock::monotonic_ns;
-use shared_types::{services, ActionStatus, ActionV2, ExecOutcome, ExecutionStatusV2, FrameMeta, HealthState, HeartbeatV2, KeypointSetV2, KeypointStatus, ProcessId, RgbdFrameV2};
+use shared_types::{services, ActionStatus, ActionV2, ExecOutcome, ExecutionStatusV2, FrameMeta, HealthState, HeartbeatV3, KeypointSetV2, KeypointStatus, ProcessId, RgbdFrameV2};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
@@ -80,7 +80,7 @@ struct Feeder {
     keypoints: hitch_bus::Publisher<KeypointSetV2>,
     status: hitch_bus::Publisher<ExecutionStatusV2>,
     actions: hitch_bus::Subscriber<ActionV2>,
-    heartbeats: hitch_bus::Subscriber<HeartbeatV2>,
+    heartbeats: hitch_bus::Subscriber<HeartbeatV3>,
     obs: Obs,
 }
 
@@ -145,7 +145,7 @@ impl Feeder {
     }
 
     /// The newest heartbeat of the inference process within `limit`.
-    fn health(&self, limit: Duration, want: impl Fn(&HeartbeatV2) -> bool) -> Option<HeartbeatV2> {
+    fn health(&self, limit: Duration, want: impl Fn(&HeartbeatV3) -> bool) -> Option<HeartbeatV3> {
         let t0 = Instant::now();
         while t0.elapsed() < limit {
             while let Some(h) = self.heartbeats.receive().unwrap() {
@@ -253,6 +253,30 @@ fn one_action_after_the_settle_exactly_once_across_a_restart() {
     kill(&mut p);
     assert!(tmp.path().join("run/inference/decisions.jsonl").is_file());
     assert!(tmp.path().join("run/inference/step_000.png").is_file(), "the decision's overlay");
+    assert!(tmp.path().join("run/inference/obs_000_rgb.png").is_file() && tmp.path().join("run/inference/obs_000_depth.npy").is_file(), "the observation it was decided on");
+
+    // The run directory's visual log: an .rrd that loads back with rerun-sdk and holds every
+    // decision's frame, depth, cloud, keypoints, action and latency.
+    let rrd = tmp.path().join("run.rrd");
+    let o = Command::new(bin("hitch")).arg("rerun").arg(tmp.path().join("run")).arg("--out").arg(&rrd).current_dir(repo()).output().unwrap();
+    assert!(o.status.success(), "hitch rerun: {}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
+    let check = r#"
+import sys
+from rerun.chunk import RrdReader
+r = RrdReader(sys.argv[1])
+assert len(r.recordings()) == 1, r.recordings()
+paths = {str(c.entity_path) for c in r.stream()}
+need = ["/world/camera", "/world/camera/rgb", "/world/camera/depth", "/world/cloud", "/world/keypoints", "/world/camera/rgb/keypoints",
+        "/world/action/pick", "/world/action/place", "/log/decisions", "/latency/infer_ms", "/latency/input_age_ms"]
+if sys.argv[2] == "hist":
+    need.append("/run/latency_summary")
+missing = [p for p in need if p not in paths]
+assert not missing, (missing, sorted(paths))
+print("ok", len(paths))
+"#;
+    let has_hist = std::fs::read_dir(tmp.path().join("run/hist")).map(|d| d.count() > 0).unwrap_or(false);
+    let o = Command::new(repo().join(".venv/bin/python")).arg("-c").arg(check).arg(&rrd).arg(if has_hist { "hist" } else { "-" }).output().unwrap();
+    assert!(o.status.success(), "the .rrd does not load back: {}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
 }
 
 fn refuses(model: &Path, state: HealthState, detail_has: &str) {

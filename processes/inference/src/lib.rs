@@ -79,6 +79,24 @@ pub struct DecisionLog {
     pub input_age_ms: f64,
     pub infer_ms: f64,
     pub outcome: Option<String>,
+    /// What the decision was made on (the visual log's `hitch rerun` reads it with the step's
+    /// `obs_NNN_rgb.png` and `obs_NNN_depth.npy`).
+    pub observation: ObservationLog,
+}
+
+/// The observation of one decision: its frame's camera and the keypoints the model saw.
+#[derive(Debug, Clone, Serialize)]
+pub struct ObservationLog {
+    pub t_capture_ns: u64,
+    pub depth_unit_m: f32,
+    /// fx, fy, cx, cy (px).
+    pub intrinsics_px: [f32; 4],
+    /// Rows of the rotation, then the translation (m): camera frame → robot base.
+    pub base_from_camera_rotation: [[f64; 3]; 3],
+    pub base_from_camera_translation_m: [f64; 3],
+    pub keypoints_m: Vec<[f32; 3]>,
+    pub keypoint_uv: Vec<[f32; 2]>,
+    pub grasp_yaw_rad: Vec<f32>,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -97,6 +115,7 @@ pub struct Outcome {
 struct StepImage {
     step: u32,
     rgb: Vec<u8>,
+    depth: Vec<u16>,
     place_logits: Vec<f32>,
     uv: [[f32; 2]; N_KEYPOINTS],
     pick_probs: [f32; N_KEYPOINTS],
@@ -121,6 +140,7 @@ impl Recorder {
             let _ = give_back.send(Box::new(StepImage {
                 step: 0,
                 rgb: vec![0; shared_types::IMAGE_PIXELS * 3],
+                depth: vec![0; shared_types::IMAGE_PIXELS],
                 place_logits: vec![0.0; space.cell_count()],
                 uv: [[0.0; 2]; N_KEYPOINTS],
                 pick_probs: [0.0; N_KEYPOINTS],
@@ -136,6 +156,12 @@ impl Recorder {
                 if let Some(f) = log.as_mut() {
                     let _ = writeln!(f, "{}", s.line);
                 }
+                // The observation as the model saw it, then the overlay drawn on it.
+                let (w, h) = (hitch_policy::overlay::W, hitch_policy::overlay::H);
+                if let Ok(png) = hitch_policy::overlay::png(&s.rgb, w, h) {
+                    let _ = std::fs::write(dir.join(format!("obs_{:03}_rgb.png", s.step)), png);
+                }
+                let _ = hitch_npy::write::<u16>(&dir.join(format!("obs_{:03}_depth.npy", s.step)), &[h, w], &s.depth);
                 hitch_policy::overlay::draw(&mut s.rgb, &space, &s.place_logits, &s.uv, &s.pick_probs, s.pick, s.place_uv);
                 if let Ok(png) = hitch_policy::overlay::png(&s.rgb, hitch_policy::overlay::W, hitch_policy::overlay::H) {
                     let _ = std::fs::write(dir.join(format!("step_{:03}.png", s.step)), png);
@@ -210,6 +236,7 @@ pub fn run(ctx: &mut Context) -> anyhow::Result<()> {
     let st_infer = ctx.hist.stage("infer")?;
     let st_total = ctx.hist.stage("total")?;
     let st_out = ctx.hist.stage("output_age")?;
+    let mut deadline = hitch_telemetry::Deadline::new(&mut ctx.hist, "infer", (cfg.budget_ms * 1e6) as u64)?;
     let mut policy = PolicyState::load(&cfg.model_path, &cfg.onnxruntime_library, &space);
     let (h, detail) = policy.health();
     heartbeat.set(h, &detail);
@@ -328,6 +355,9 @@ pub fn run(ctx: &mut Context) -> anyhow::Result<()> {
                 let decision = model.decide(&obs, &mut out);
                 let t_inf = monotonic_ns();
                 ctx.hist.record(st_infer, t_inf - t0);
+                if deadline.check(&mut ctx.hist, t_inf - t0) {
+                    heartbeat.deadline_misses = deadline.misses;
+                }
                 let step = log.len() as u32;
                 let mut entry = DecisionLog {
                     step,
@@ -347,12 +377,23 @@ pub fn run(ctx: &mut Context) -> anyhow::Result<()> {
                     input_age_ms: input_age as f64 * 1e-6,
                     infer_ms: (t_inf - t0) as f64 * 1e-6,
                     outcome: None,
+                    observation: ObservationLog {
+                        t_capture_ns: kp.header.t_capture_ns,
+                        depth_unit_m: frame.depth_unit_m,
+                        intrinsics_px: [kp.intrinsics.fx_px, kp.intrinsics.fy_px, kp.intrinsics.cx_px, kp.intrinsics.cy_px],
+                        base_from_camera_rotation: kp.base_from_camera.rotation,
+                        base_from_camera_translation_m: kp.base_from_camera.translation_m,
+                        keypoints_m: kp.positions_base_m[..n].to_vec(),
+                        keypoint_uv: kp.pixel_uv[..n].to_vec(),
+                        grasp_yaw_rad: kp.grasp_yaw_rad[..n].to_vec(),
+                    },
                 };
                 let record = |entry: &DecisionLog, pick: Option<usize>, place: Option<[f64; 2]>| {
                     if let Some(r) = &recorder {
                         r.record(|b| {
                             b.step = step;
                             b.rgb.copy_from_slice(&frame.rgb[..]);
+                            b.depth.copy_from_slice(&frame.depth[..]);
                             b.place_logits.copy_from_slice(&out.place_logits);
                             b.uv.copy_from_slice(&kp.pixel_uv[..N_KEYPOINTS]);
                             b.pick_probs = out.pick_probs();

@@ -175,6 +175,8 @@ pub fn run(ctx: &mut Context) -> anyhow::Result<()> {
     let st_svd = ctx.hist.stage("svd")?;
     let st_total = ctx.hist.stage("total")?;
     let st_out = ctx.hist.stage("output_age")?;
+    let budget_ns = (ctx.config.perception.budget_ms * 1e6) as u64;
+    let mut deadline = hitch_telemetry::Deadline::new(&mut ctx.hist, "total", budget_ns)?;
     let mut estimator = RopeEstimator::new(&ctx.config.perception);
     // The segmented base-frame cloud of every valid frame, when asked for (tools, recording).
     let mut cloud_pub = match ctx.config.perception.publish_cloud {
@@ -212,6 +214,9 @@ pub fn run(ctx: &mut Context) -> anyhow::Result<()> {
                         heartbeat.set(HealthState::Degraded, status.describe());
                     }
                     ctx.hist.record(st_total, times.total_ns);
+                    if deadline.check(&mut ctx.hist, times.total_ns) {
+                        heartbeat.deadline_misses = deadline.misses;
+                    }
                     ctx.hist.record(st_out, t_out.saturating_sub(frame.header.t_capture_ns));
                     heartbeat.outputs_published += 1;
                     if let (Some(cp), KeypointStatus::Valid) = (cloud_pub.as_mut(), status) {

@@ -293,11 +293,11 @@ fn run_robot(
     [st_period, st_age, st_cycle]: [hitch_telemetry::StageId; 3],
 ) -> anyhow::Result<()> {
     use robot::{Command, RobotLink};
-    use shared_types::{HeartbeatV2, RobotStateV2};
+    use shared_types::{HeartbeatV3, RobotStateV2};
     let cfg = ctx.config.servo.clone();
     let model = ur_kinematics::UrModel::ur10e().with_tool(nalgebra::Isometry3::translation(0.0, 0.0, cfg.tcp_offset_m));
     let params = motion::MotionParams { lift_m: cfg.lift_m, ..motion::MotionParams::default() };
-    let hb_sub = ctx.bus.subscriber::<HeartbeatV2>(services::HEARTBEAT)?;
+    let hb_sub = ctx.bus.subscriber::<HeartbeatV3>(services::HEARTBEAT)?;
     let mut state_pub = ctx.bus.publisher::<RobotStateV2>(services::ROBOT_STATE)?;
     let max_age_ns = cfg.max_observation_age_ms * 1_000_000;
     let hb_timeout_ns = cfg.heartbeat_timeout_ms * 1_000_000;

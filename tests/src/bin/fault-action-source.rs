@@ -7,7 +7,7 @@
 
 use hitch_bus::Bus;
 use rt_config::clock::monotonic_ns;
-use shared_types::{services, ActionStatus, ActionV2, HealthState, HeartbeatV2, ProcessId};
+use shared_types::{services, ActionStatus, ActionV2, HealthState, HeartbeatV3, ProcessId};
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
@@ -31,7 +31,7 @@ fn main() {
     let place = xyz(&get("--place").expect("--place"));
     let theta: f32 = get("--theta-rad").and_then(|s| s.parse().ok()).unwrap_or(0.0);
     let bus = Bus::open(&cfg.bus, &format!("fault-source-{}", std::process::id()), ProcessId::Expert).expect("bus");
-    let mut hb = bus.publisher::<HeartbeatV2>(services::HEARTBEAT).expect("heartbeat");
+    let mut hb = bus.publisher::<HeartbeatV3>(services::HEARTBEAT).expect("heartbeat");
     let mut act = bus.publisher::<ActionV2>(services::ACTION).expect("action");
     // Exactly once across restarts: number actions after the last one the servo handled.
     let status = bus.subscriber::<shared_types::ExecutionStatusV2>(services::EXEC_STATUS).expect("status");

@@ -1,20 +1,18 @@
 //! One-way latency, publisher → subscriber in two processes, for 1 KB, 100 KB and 1.5 MB
 //! payloads, side by side in one run:
 //!
-//! - `iox-poll`: the robohitch bus (iceoryx2, zero-copy), subscriber busy-polls `receive()`;
-//! - `iox-event`: the same bus, subscriber sleeps on the topic's event listener (what the
-//!   processes do);
-//! - `uds`: copying baseline — Unix stream socket, payload serialized into a buffer, written, read
-//!   and deserialized into a struct on the other side.
+//! - `bus/<size>` ours: the robohitch bus (iceoryx2, zero-copy), the subscriber sleeping on the
+//!   topic's event listener (what the processes do);
+//! - `bus/<size>/poll` ours: the same bus, the subscriber busy-polling `receive()`;
+//! - `bus/<size>` `uds-serde`: the copying baseline — a Unix stream socket, the payload
+//!   serialized into a buffer, written, read and deserialized into a struct on the other side.
 //!
-//! Latency is measured from "payload ready in the publisher" (after the fill, before send or
+//! Latency runs from "payload ready in the publisher" (after the fill, before send or
 //! serialization) to "payload usable in the subscriber" (sample in hand / struct deserialized),
-//! both CLOCK_MONOTONIC. Reports p50/p99/p99.9/max (never a mean).
-//!
-//! `cargo run --release -p hitch_bench --bin bench-bus-latency -- [--samples N] [--rate-hz R]`
+//! both CLOCK_MONOTONIC. Publisher on CPU 0, subscriber on CPU 1.
 
+use crate::harness::{Results, Series};
 use anyhow::{bail, Context as _};
-use clap::Parser;
 use hdrhistogram::serialization::{Deserializer, Serializer, V2Serializer};
 use hdrhistogram::Histogram;
 use hitch_bus::testing::TestDomain;
@@ -28,6 +26,33 @@ use std::os::unix::net::{UnixListener, UnixStream};
 use std::path::PathBuf;
 use std::process::Command;
 use std::time::{Duration, Instant};
+
+/// The subscriber side of one configuration (`hitch-bench bus-sub`, a second process).
+#[derive(Debug, Clone, clap::Args)]
+pub struct SubArgs {
+    #[arg(long)]
+    pub transport: String,
+    #[arg(long)]
+    pub size: usize,
+    #[arg(long)]
+    pub samples: u64,
+    #[arg(long, action = clap::ArgAction::Set)]
+    pub pin: bool,
+    #[arg(long)]
+    pub out: PathBuf,
+    #[arg(long)]
+    pub prefix: String,
+    #[arg(long)]
+    pub root: PathBuf,
+}
+
+/// The publisher's settings.
+#[derive(Debug, Clone)]
+pub struct BusOpts {
+    pub samples: u64,
+    pub rate_hz: f64,
+    pub pin: bool,
+}
 
 const TOPIC: &str = "robohitch/bench/latency";
 
@@ -61,32 +86,6 @@ macro_rules! payload {
 payload!(Payload1K, "robohitch.bench.Payload1K", 1024);
 payload!(Payload100K, "robohitch.bench.Payload100K", 100 * 1024);
 payload!(Payload1500K, "robohitch.bench.Payload1500K", 1_536_000);
-
-#[derive(Debug, Parser)]
-struct Args {
-    /// Messages per configuration.
-    #[arg(long, default_value_t = 3000)]
-    samples: u64,
-    /// Publishing rate.
-    #[arg(long, default_value_t = 200.0)]
-    rate_hz: f64,
-    /// Pin publisher to CPU 0 and subscriber to CPU 1.
-    #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
-    pin: bool,
-    /// Internal: run as the subscriber of one configuration.
-    #[arg(long, hide = true)]
-    role_sub: bool,
-    #[arg(long, hide = true)]
-    transport: Option<String>,
-    #[arg(long, hide = true)]
-    size: Option<usize>,
-    #[arg(long, hide = true)]
-    out: Option<PathBuf>,
-    #[arg(long, hide = true)]
-    prefix: Option<String>,
-    #[arg(long, hide = true)]
-    root: Option<PathBuf>,
-}
 
 fn pin_to(cpu: usize) {
     let cfg = rt_config::RtConfig { priority: 0, cpus: vec![cpu], lock_memory: false };
@@ -148,18 +147,18 @@ fn sub_uds(size: usize, n: u64, sock: &std::path::Path, ready: &std::path::Path)
     Ok(h)
 }
 
-fn subscriber(args: &Args) -> anyhow::Result<()> {
+pub fn subscriber(args: &SubArgs) -> anyhow::Result<()> {
     if args.pin {
         pin_to(1);
     }
-    let out = args.out.clone().context("--out")?;
+    let out = args.out.clone();
     let ready = out.with_extension("ready");
-    let size = args.size.context("--size")?;
-    let transport = args.transport.clone().context("--transport")?;
+    let size = args.size;
+    let transport = args.transport.clone();
     let h = if transport == "uds" {
         sub_uds(size - core::mem::size_of::<MsgHeader>(), args.samples, &out.with_extension("sock"), &ready)?
     } else {
-        let cfg = BusConfig { prefix: args.prefix.clone().context("--prefix")?, root_path: args.root.clone().context("--root")? };
+        let cfg = BusConfig { prefix: args.prefix.clone(), root_path: args.root.clone() };
         let bus = Bus::open(&cfg, "bench-sub", ProcessId::Bench)?;
         let event = transport == "iox-event";
         match size {
@@ -249,19 +248,14 @@ fn pub_uds(size: usize, n: u64, period: Duration, sock: &std::path::Path) -> any
     Ok(())
 }
 
-struct Result_ {
-    size: usize,
-    transport: &'static str,
-    h: Histogram<u64>,
-}
 
-fn run_one(args: &Args, size: usize, transport: &'static str, dir: &std::path::Path) -> anyhow::Result<Result_> {
+fn run_one(args: &BusOpts, size: usize, transport: &'static str, dir: &std::path::Path) -> anyhow::Result<Histogram<u64>> {
     let domain = TestDomain::new("bench");
-    let out = dir.join(format!("{transport}-{size}.hgrm"));
+    let out = dir.join(format!("{transport}-{size}.hdr"));
     let ready = out.with_extension("ready");
     let _ = std::fs::remove_file(&ready);
     let mut child = Command::new(std::env::current_exe()?)
-        .args(["--role-sub", "--transport", transport, "--size", &size.to_string()])
+        .args(["bus-sub", "--transport", transport, "--size", &size.to_string()])
         .args(["--samples", &args.samples.to_string(), "--pin", &args.pin.to_string()])
         .arg("--out")
         .arg(&out)
@@ -292,7 +286,7 @@ fn run_one(args: &Args, size: usize, transport: &'static str, dir: &std::path::P
         drop(bus);
         let bytes = std::fs::read(&out)?;
         let h: Histogram<u64> = Deserializer::new().deserialize(&mut bytes.as_slice()).map_err(|e| anyhow::anyhow!("{e:?}"))?;
-        return Ok(Result_ { size, transport, h });
+        return Ok(h);
     }
     let status = child.wait()?;
     if !status.success() {
@@ -300,69 +294,41 @@ fn run_one(args: &Args, size: usize, transport: &'static str, dir: &std::path::P
     }
     let bytes = std::fs::read(&out)?;
     let h: Histogram<u64> = Deserializer::new().deserialize(&mut bytes.as_slice()).map_err(|e| anyhow::anyhow!("{e:?}"))?;
-    Ok(Result_ { size, transport, h })
+    Ok(h)
 }
 
-fn main() -> anyhow::Result<()> {
-    let args = Args::parse();
-    if args.role_sub {
-        return subscriber(&args);
+
+fn human(size: usize) -> &'static str {
+    match size {
+        1024 => "1KB",
+        102_400 => "100KB",
+        _ => "1.5MB",
     }
+}
+
+/// Every payload size × transport, into `res`.
+pub fn run(res: &mut Results, args: &BusOpts) -> anyhow::Result<()> {
     if args.pin {
         pin_to(0);
     }
     let dir = tempfile::tempdir()?;
-    let sizes = [1024usize, 102_400, 1_536_000];
-    let transports = ["iox-poll", "iox-event", "uds"];
-    println!(
-        "bus one-way latency: {} samples per row at {} Hz, two processes{}",
-        args.samples,
-        args.rate_hz,
-        if args.pin { ", pinned to CPUs 0/1" } else { "" }
-    );
-    println!(
-        "{:<9} {:<10} {:>7} {:>10} {:>10} {:>10} {:>10}",
-        "payload", "transport", "count", "p50", "p99", "p99.9", "max"
-    );
-    let mut results = Vec::new();
-    for &size in &sizes {
-        for &t in &transports {
-            let r = run_one(&args, size, t, dir.path()).with_context(|| format!("{t} {size} B"))?;
-            let (_, p50, _, p99, p999, max) = hitch_telemetry::summarize(&r.h);
-            println!(
-                "{:<9} {:<10} {:>7} {:>10} {:>10} {:>10} {:>10}",
-                human(r.size),
-                r.transport,
-                r.h.len(),
-                hitch_telemetry::fmt_ns(p50),
-                hitch_telemetry::fmt_ns(p99),
-                hitch_telemetry::fmt_ns(p999),
-                hitch_telemetry::fmt_ns(max)
-            );
-            results.push(r);
+    res.notes.push(format!("bus: {} samples per row at {} Hz, two processes{}", args.samples, args.rate_hz, if args.pin { ", pinned to CPUs 0/1" } else { "" }));
+    for size in [1024usize, 102_400, 1_536_000] {
+        for t in ["iox-event", "iox-poll", "uds"] {
+            let r = run_one(args, size, t, dir.path()).with_context(|| format!("bus {t} {size} B"))?;
+            let name = match t {
+                "iox-poll" => format!("bus/{}/poll", human(size)),
+                _ => format!("bus/{}", human(size)),
+            };
+            let mut extra = serde_json::Map::new();
+            extra.insert("payload_bytes".into(), size.into());
+            // One interval: the subscriber measured in its own process.
+            let series = Series::from_histogram(r, args.samples as f64 / args.rate_hz);
+            res.add(&name, if t == "uds" { "uds-serde" } else { "ours" }, series, extra);
         }
+        let n = format!("bus/{}", human(size));
+        res.pair(&n, &n, "uds-serde");
+        res.pair(&format!("{n}/poll"), &n, "uds-serde");
     }
-    // Flatness of the zero-copy path: p99 at 1.5 MB vs 1 KB, and the copy's growth.
-    let p99 = |size: usize, t: &str| {
-        results.iter().find(|r| r.size == size && r.transport == t).map(|r| r.h.value_at_quantile(0.99)).unwrap_or(0)
-    };
-    for t in transports {
-        println!(
-            "{t}: p99 1.5 MB / 1 KB = {:.2}×",
-            p99(1_536_000, t) as f64 / p99(1024, t).max(1) as f64
-        );
-    }
-    println!(
-        "p99 uds / iox-poll at 1.5 MB: {:.1}×",
-        p99(1_536_000, "uds") as f64 / p99(1_536_000, "iox-poll").max(1) as f64
-    );
     Ok(())
-}
-
-fn human(size: usize) -> String {
-    match size {
-        1024 => "1 KB".into(),
-        102_400 => "100 KB".into(),
-        _ => "1.5 MB".into(),
-    }
 }
