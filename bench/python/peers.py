@@ -44,6 +44,20 @@ def main():
     res = {}
     from sklearn.cluster import DBSCAN, KMeans
     res["sklearn_dbscan"] = timed(lambda: DBSCAN(eps=a.eps, min_samples=a.min_samples, n_jobs=1).fit(P), a.reps)
+    # scikit-learn's K-means before the other peers run in this process: after them it measured
+    # 1.5x slower (5k cloud, 20 clusters: 118-130 ms after the PyPI dbscan and Open3D runs, 79-81 ms
+    # before), which is not K-means' own time.
+    if a.labels and a.kmeans:
+        L = np.load(a.labels)
+        jobs = [(int(c), int(k)) for c, k in (x.split(":") for x in a.kmeans.split(",") if x)]
+        P64 = P.astype(np.float64)
+        sets = [(P64[L == c], k) for c, k in jobs]
+
+        def km():
+            for pts, k in sets:
+                KMeans(n_clusters=k, init="k-means++", n_init=a.n_init, random_state=0).fit(pts)
+
+        res["sklearn_kmeans"] = timed(km, a.reps)
     try:
         import dbscan as pypi_dbscan
         P64 = P.astype(np.float64)
@@ -56,17 +70,6 @@ def main():
         res["open3d_dbscan"] = timed(lambda: pcd.cluster_dbscan(eps=a.eps, min_points=a.min_samples), a.reps)
     except Exception as e:  # noqa: BLE001 - report any import/runtime failure of the peer
         res["open3d_error"] = str(e)
-    if a.labels and a.kmeans:
-        L = np.load(a.labels)
-        jobs = [(int(c), int(k)) for c, k in (x.split(":") for x in a.kmeans.split(",") if x)]
-        P64 = P.astype(np.float64)
-        sets = [(P64[L == c], k) for c, k in jobs]
-
-        def km():
-            for pts, k in sets:
-                KMeans(n_clusters=k, init="k-means++", n_init=a.n_init, random_state=0).fit(pts)
-
-        res["sklearn_kmeans"] = timed(km, a.reps)
     print(json.dumps(res))
 
 

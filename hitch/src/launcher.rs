@@ -1,9 +1,12 @@
 //! `hitch up`: starts the process set as child processes and supervises it.
 //!
-//! Semantics (the systemd units will have the same): each enabled process is started in the
-//! order of `PROCESS_NAMES`; when one exits, its restart policy (`[launcher.restart]` or its own
-//! `[<name>.restart]`) decides: `on-failure` restarts after a non-zero exit or a signal, `always`
-//! after any exit, up to `max_restarts`, after an exponential back-off. SIGTERM/SIGINT to the
+//! Semantics (the systemd units of `hitch units` have the same): each enabled process is started
+//! in the order of `PROCESS_NAMES`; when one exits, its restart policy (`[launcher.restart]` or
+//! its own `[<name>.restart]`) decides: `on-failure` restarts after a non-zero exit or a signal,
+//! `always` after any exit, up to `max_restarts` within `restart_window_ms`, after an exponential
+//! back-off; a process given up on stops the set (exit non-zero). A child whose heartbeats stop
+//! for longer than `health_timeout_ms` (after its first) is hung: SIGKILLed, and its exit goes to
+//! the restart policy (systemd's watchdog does the same with WATCHDOG=1). SIGTERM/SIGINT to the
 //! launcher (or `--duration-s` running out) sends SIGTERM to every child (servo first: it is the
 //! one that must bring the arm to rest), SIGKILL after `grace_period_ms`, then removes what dead
 //! nodes left in shared memory. Health comes from the children's heartbeats.
@@ -129,6 +132,10 @@ struct Supervised {
     child: Option<Child>,
     pid: u32,
     restarts: u32,
+    /// When each restart happened (those within the policy's window count against it).
+    restart_times: Vec<Instant>,
+    /// Times it was killed as hung.
+    hangs: u32,
     state: ChildState,
     restart_at: Option<Instant>,
     last_exit: Option<String>,
@@ -140,6 +147,8 @@ pub struct ProcessStatus {
     pub pid: u32,
     pub state: ChildState,
     pub restarts: u32,
+    /// Times it was SIGKILLed as hung (no heartbeat within the health timeout).
+    pub hangs: u32,
     pub last_exit: Option<String>,
     pub health: String,
     pub detail: String,
@@ -184,7 +193,7 @@ fn process_id(name: &str) -> ProcessId {
 }
 
 /// `<run.dir>/<YYYYmmdd-HHMMSS>-<pid>` plus a `latest` link next to it.
-fn new_run_dir(base: &Path) -> anyhow::Result<PathBuf> {
+pub(crate) fn new_run_dir(base: &Path) -> anyhow::Result<PathBuf> {
     let secs = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH)?.as_secs() as libc::time_t;
     // SAFETY: gmtime_r writes into the provided tm.
     let mut tm: libc::tm = unsafe { core::mem::zeroed() };
@@ -228,6 +237,12 @@ fn spawn(
         .arg(config_abs)
         .arg("--run-dir")
         .arg(run_dir)
+        // The child stops when this launcher dies (hitch_runtime::stop_with_launcher); systemd's
+        // notification socket is the launcher's, never a child's.
+        .env(hitch_runtime::LAUNCHER_PID_ENV, std::process::id().to_string())
+        .env_remove("NOTIFY_SOCKET")
+        .env_remove("WATCHDOG_USEC")
+        .env_remove("WATCHDOG_PID")
         .stdin(Stdio::null())
         .stdout(log.try_clone()?)
         .stderr(log)
@@ -261,6 +276,7 @@ fn status_of(set: &[Supervised], health: &BTreeMap<ProcessId, Health>, timeout: 
                 pid: s.pid,
                 state: s.state,
                 restarts: s.restarts,
+                hangs: s.hangs,
                 last_exit: s.last_exit.clone(),
                 health: h.map(|h| h.state.name().to_string()).unwrap_or_else(|| "no heartbeat".into()),
                 detail: h.map(|h| h.detail.clone()).unwrap_or_default(),
@@ -340,6 +356,8 @@ pub fn up(opts: &UpOptions) -> anyhow::Result<UpOutcome> {
             child: None,
             pid: 0,
             restarts: 0,
+            restart_times: Vec::new(),
+            hangs: 0,
             state: ChildState::Exited,
             restart_at: None,
             last_exit: None,
@@ -398,7 +416,25 @@ pub fn up(opts: &UpOptions) -> anyhow::Result<UpOutcome> {
             );
         }
         let now = Instant::now();
+        let mut gave_up = false;
         for s in set.iter_mut() {
+            // A hang is a failure: a child whose heartbeats stopped (after its first one, so a
+            // slow start-up is not a hang) is SIGKILLed, and its exit goes to the restart policy
+            // like any other, as systemd's watchdog would.
+            if let (Some(child), Some(h)) = (s.child.as_mut(), health.get(&s.id)) {
+                if h.pid == s.pid && now.duration_since(h.seen) > health_timeout {
+                    eprintln!(
+                        "hitch up: {} (pid {}) sent no heartbeat for {:?} (health timeout {:?}): hung; SIGKILL",
+                        s.name,
+                        s.pid,
+                        now.duration_since(h.seen),
+                        health_timeout
+                    );
+                    let _ = child.kill();
+                    let _ = child.wait();
+                    s.hangs += 1;
+                }
+            }
             if let Some(child) = s.child.as_mut() {
                 if let Some(exit) = child.try_wait()? {
                     let how = describe_exit(exit);
@@ -408,15 +444,19 @@ pub fn up(opts: &UpOptions) -> anyhow::Result<UpOutcome> {
                     }
                     s.child = None;
                     s.last_exit = Some(how.clone());
-                    if s.policy.should_restart(exit.success(), s.restarts) {
-                        let delay = Duration::from_millis(s.policy.backoff_for(s.restarts + 1));
+                    let window = Duration::from_millis(s.policy.restart_window_ms);
+                    s.restart_times.retain(|t| now.duration_since(*t) < window);
+                    let in_window = s.restart_times.len() as u32;
+                    if s.policy.should_restart(exit.success(), in_window) {
+                        let delay = Duration::from_millis(s.policy.backoff_for(in_window + 1));
                         s.state = ChildState::WaitingToRestart;
                         s.restart_at = Some(now + delay);
                         eprintln!("hitch up: {} (pid {}) ended with {how}; restart in {delay:?}", s.name, s.pid);
                     } else {
                         s.state = if exit.success() { ChildState::Exited } else { ChildState::GaveUp };
+                        gave_up |= s.state == ChildState::GaveUp;
                         eprintln!(
-                            "hitch up: {} (pid {}) ended with {how}; not restarted ({} restarts so far, policy {:?})",
+                            "hitch up: {} (pid {}) ended with {how}; not restarted ({} restarts so far, {in_window} within {window:?}, policy {:?})",
                             s.name, s.pid, s.restarts, s.policy.policy
                         );
                     }
@@ -426,9 +466,16 @@ pub fn up(opts: &UpOptions) -> anyhow::Result<UpOutcome> {
                 // Resources the dead child left behind go first, so the new one starts clean.
                 bus.cleanup_dead_nodes();
                 s.restarts += 1;
+                s.restart_times.push(now);
                 spawn(s, opts, &config_abs, &run_dir)?;
                 eprintln!("hitch up: restarted {} (restart {}), pid {}", s.name, s.restarts, s.pid);
             }
+        }
+        if gave_up {
+            // A process the policy gave up on: the set cannot go on without it.
+            eprintln!("hitch up: a process was given up on; stopping the set");
+            request_shutdown();
+            break;
         }
         let mono = rt_config::clock::monotonic_ns();
         if cleanup_every.due(mono) {

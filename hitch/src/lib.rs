@@ -2,6 +2,7 @@
 
 pub mod launcher;
 pub mod policy_cli;
+pub mod units;
 
 use anyhow::{bail, Context as _};
 use hitch_bus::{shutdown_requested, Bus};

@@ -73,6 +73,35 @@ enum Cmd {
         #[arg(long)]
         out: Option<PathBuf>,
     },
+    /// The systemd unit set of a config (docs/deploy.md): robohitch.target, a prepare unit and
+    /// one Type=notify service per enabled process, generated from the TOML.
+    Units {
+        #[arg(long, default_value = "configs/robot.toml")]
+        config: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        /// Install prefix on the robot PC (binaries in <prefix>/bin, the working directory).
+        #[arg(long, default_value = "/opt/robohitch")]
+        prefix: PathBuf,
+        /// Where the installed config lives (default /etc/robohitch/<config's file name>).
+        #[arg(long)]
+        installed_config: Option<PathBuf>,
+        /// The system user every process runs as.
+        #[arg(long, default_value = "robohitch")]
+        user: String,
+    },
+    /// Before the set starts (the prepare unit): bus root, dead nodes of an earlier set removed,
+    /// a fresh run directory linked as <run.dir>/latest.
+    Prepare {
+        #[arg(long, default_value = "configs/robot.toml")]
+        config: PathBuf,
+    },
+    /// After the set stopped (the prepare unit's ExecStop): dead nodes and the idle domain
+    /// removed; fails when bus resources are still left.
+    Cleanup {
+        #[arg(long, default_value = "configs/robot.toml")]
+        config: PathBuf,
+    },
     /// Health of a running process set (from its heartbeats).
     Status {
         #[arg(long, default_value = "configs/sim.toml")]
@@ -399,6 +428,32 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             let st = cmd.status().with_context(|| format!("running {} (scripts/setup.sh installs rerun-sdk)", python.display()))?;
             anyhow::ensure!(st.success(), "{} failed ({st})", script.display());
             Ok(ExitCode::SUCCESS)
+        }
+        Cmd::Units { config, out, prefix, installed_config, user } => {
+            let cfg = Config::load(&config)?;
+            let installed = installed_config.unwrap_or_else(|| PathBuf::from("/etc/robohitch").join(config.file_name().unwrap_or_default()));
+            let files = hitch::units::units(&cfg, &hitch::units::Install { prefix, config: installed, user }, &config)?;
+            hitch::units::write(&out, &files)?;
+            for (name, _) in &files {
+                println!("{}", out.join(name).display());
+            }
+            Ok(ExitCode::SUCCESS)
+        }
+        Cmd::Prepare { config } => {
+            let cfg = Config::load(&config)?;
+            let dir = hitch::units::prepare(&cfg)?;
+            println!("run directory {}", dir.display());
+            Ok(ExitCode::SUCCESS)
+        }
+        Cmd::Cleanup { config } => {
+            let cfg = Config::load(&config)?;
+            let left = hitch::units::cleanup(&cfg)?;
+            if left.is_empty() {
+                Ok(ExitCode::SUCCESS)
+            } else {
+                eprintln!("hitch cleanup: bus resources left: {left:?}");
+                Ok(ExitCode::from(1))
+            }
         }
         Cmd::Status { config } => {
             let cfg = Config::load(&config)?;

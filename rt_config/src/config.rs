@@ -92,9 +92,10 @@ pub enum RestartMode {
     Always,
 }
 
-/// Restart policy of a supervised process (launcher now, systemd units later, same semantics:
-/// `on-failure` = restart after a non-zero exit or a signal, up to `max_restarts`, with an
-/// exponential back-off from `backoff_ms` capped at `backoff_max_ms`).
+/// Restart policy of a supervised process (`hitch up`'s launcher and the systemd units of
+/// `hitch units`, same semantics: `on-failure` = restart after a non-zero exit or a signal, at
+/// most `max_restarts` within any `restart_window_ms`, then give up; an exponential back-off
+/// from `backoff_ms` capped at `backoff_max_ms` (systemd: `RestartSec=backoff_ms`)).
 #[derive(Debug, Clone, Copy, Deserialize, PartialEq, Eq)]
 #[serde(deny_unknown_fields)]
 pub struct RestartPolicy {
@@ -102,11 +103,17 @@ pub struct RestartPolicy {
     pub max_restarts: u32,
     pub backoff_ms: u64,
     pub backoff_max_ms: u64,
+    #[serde(default = "default_restart_window_ms")]
+    pub restart_window_ms: u64,
+}
+
+fn default_restart_window_ms() -> u64 {
+    60_000
 }
 
 impl Default for RestartPolicy {
     fn default() -> Self {
-        RestartPolicy { policy: RestartMode::OnFailure, max_restarts: 5, backoff_ms: 200, backoff_max_ms: 5000 }
+        RestartPolicy { policy: RestartMode::OnFailure, max_restarts: 5, backoff_ms: 200, backoff_max_ms: 5000, restart_window_ms: default_restart_window_ms() }
     }
 }
 
@@ -117,14 +124,15 @@ impl RestartPolicy {
         self.backoff_ms.saturating_mul(1u64 << shift).min(self.backoff_max_ms)
     }
 
-    /// Whether an exit (`success` = exit status 0) may be followed by restart number `n`.
-    pub fn should_restart(&self, success: bool, restarts_so_far: u32) -> bool {
+    /// Whether an exit (`success` = exit status 0) may be followed by another restart, given the
+    /// restarts already made within the last `restart_window_ms`.
+    pub fn should_restart(&self, success: bool, restarts_in_window: u32) -> bool {
         let wanted = match self.policy {
             RestartMode::Never => false,
             RestartMode::OnFailure => !success,
             RestartMode::Always => true,
         };
-        wanted && restarts_so_far < self.max_restarts
+        wanted && restarts_in_window < self.max_restarts
     }
 }
 
@@ -1027,6 +1035,7 @@ fn check_restart(key: &str, r: &RestartPolicy) -> Result<(), (String, String)> {
     if r.backoff_max_ms < r.backoff_ms {
         return Err((format!("{key}.backoff_max_ms"), "must be >= backoff_ms".into()));
     }
+    in_range(&format!("{key}.restart_window_ms"), r.restart_window_ms, 1_000, 86_400_000)?;
     Ok(())
 }
 
@@ -1160,7 +1169,7 @@ rate_hz = 500
 
     #[test]
     fn restart_policy_semantics() {
-        let p = RestartPolicy { policy: RestartMode::OnFailure, max_restarts: 2, backoff_ms: 100, backoff_max_ms: 250 };
+        let p = RestartPolicy { policy: RestartMode::OnFailure, max_restarts: 2, backoff_ms: 100, backoff_max_ms: 250, restart_window_ms: 60_000 };
         assert!(p.should_restart(false, 0));
         assert!(p.should_restart(false, 1));
         assert!(!p.should_restart(false, 2));

@@ -13,6 +13,8 @@ use rt_config::clock::monotonic_ns;
 use rt_config::{Config, RtConfig};
 use shared_types::{services, HealthState, HeartbeatV3, ProcessId, Text64};
 use std::path::PathBuf;
+
+pub mod sd_notify;
 use std::process::ExitCode;
 
 /// Command line shared by every process binary.
@@ -109,6 +111,9 @@ pub struct Heartbeat {
     pub errors: u64,
     pub last_input_seq: u64,
     pub deadline_misses: u64,
+    /// systemd's watchdog: pinged from [`tick`](Self::tick), i.e. only while the loop that ticks
+    /// makes progress.
+    notifier: sd_notify::Notifier,
 }
 
 impl Heartbeat {
@@ -123,6 +128,7 @@ impl Heartbeat {
             errors: 0,
             last_input_seq: 0,
             deadline_misses: 0,
+            notifier: sd_notify::Notifier::from_env().unwrap_or_else(|_| sd_notify::Notifier::disabled()),
         })
     }
 
@@ -131,8 +137,10 @@ impl Heartbeat {
         self.detail.set(detail);
     }
 
-    /// Publishes when due. Allocation-free.
+    /// Publishes when due, and pings systemd's watchdog when that is due. Allocation-free,
+    /// non-blocking.
     pub fn tick(&mut self, now_ns: u64) -> Result<(), hitch_bus::PublishError> {
+        self.notifier.watchdog(now_ns);
         if self.every.due(now_ns) {
             self.send_now()?;
         }
@@ -157,6 +165,28 @@ impl Heartbeat {
     }
 }
 
+/// Set by `hitch up` in every child's environment: the launcher's pid.
+pub const LAUNCHER_PID_ENV: &str = "HITCH_LAUNCHER_PID";
+
+/// Under `hitch up`: SIGTERM to this process when the launcher dies (PR_SET_PDEATHSIG), so the
+/// set stops as on a normal shutdown (the servo stops the arm) instead of running unsupervised.
+/// Errs when the launcher is already gone. Elsewhere (systemd, by hand): nothing.
+pub fn stop_with_launcher() -> anyhow::Result<()> {
+    let Ok(pid) = std::env::var(LAUNCHER_PID_ENV) else { return Ok(()) };
+    let launcher: i32 = pid.trim().parse().map_err(|_| anyhow::anyhow!("{LAUNCHER_PID_ENV}={pid:?} is not a pid"))?;
+    // SAFETY: prctl(PR_SET_PDEATHSIG) takes a signal number and changes only this process.
+    if unsafe { libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM as libc::c_ulong, 0, 0, 0) } != 0 {
+        anyhow::bail!("PR_SET_PDEATHSIG: {}", std::io::Error::last_os_error());
+    }
+    // The launcher may have died between fork and prctl: then no signal will ever come.
+    // SAFETY: getppid has no preconditions.
+    let parent = unsafe { libc::getppid() };
+    if parent != launcher {
+        anyhow::bail!("the launcher (pid {launcher}) is gone (parent now {parent}): not starting unsupervised");
+    }
+    Ok(())
+}
+
 /// The whole life of a process binary. Exit codes: 0 clean stop, 1 runtime failure, 2 bad
 /// config or arguments.
 pub fn main(
@@ -176,6 +206,10 @@ pub fn main(
         println!("{}: config ok", args.config.display());
         return ExitCode::SUCCESS;
     }
+    if let Err(e) = stop_with_launcher() {
+        eprintln!("hitch-{name}: {e}");
+        return ExitCode::from(1);
+    }
     let report = rt_config::rt::apply(rt_settings(&config, name));
     for w in &report.warnings {
         eprintln!("hitch-{name}: warning: {w}");
@@ -190,6 +224,15 @@ pub fn main(
             return ExitCode::from(1);
         }
     };
+    // systemd (Type=notify): ready once the config, the bus and the histograms are up.
+    let notifier = match sd_notify::Notifier::from_env() {
+        Ok(n) => n,
+        Err(e) => {
+            eprintln!("hitch-{name}: warning: no systemd notifications: {e}");
+            sd_notify::Notifier::disabled()
+        }
+    };
+    notifier.notify("READY=1");
     if ctx.bus.dead_nodes_cleaned() > 0 {
         eprintln!("hitch-{name}: cleaned up {} dead node(s) of an earlier run", ctx.bus.dead_nodes_cleaned());
     }
@@ -201,6 +244,7 @@ pub fn main(
         report.memory_locked
     );
     let result = run(&mut ctx);
+    notifier.notify("STOPPING=1");
     if let Err(e) = ctx.hist.flush() {
         eprintln!("hitch-{name}: cannot write histograms: {e}");
     }

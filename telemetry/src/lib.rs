@@ -341,9 +341,12 @@ pub fn summarize(h: &Histogram<u64>) -> (u64, u64, u64, u64, u64, u64) {
     )
 }
 
+/// One row per (process, stage); a deadline's overrun stage only when it has misses (the
+/// deadline lines below the table say so otherwise).
 pub fn rows(merged: &Merged) -> Vec<Row> {
     merged
         .iter()
+        .filter(|((_, s), h)| !(s.starts_with(OVER_BUDGET) && h.is_empty()))
         .map(|((p, s), h)| {
             let (count, p50, p90, p99, p999, max) = summarize(h);
             Row {

@@ -43,7 +43,9 @@ heartbeat_period_ms = 50
 
 [launcher]
 grace_period_ms = 1500
-health_timeout_ms = 500
+# A heartbeat older than this is a hang (SIGKILL, then the restart policy): 40 periods, so that
+# a debug build starved on a shared 2-core CI machine is not taken for hung.
+health_timeout_ms = 2000
 status_period_ms = 200
 restart = {{ policy = "on-failure", max_restarts = 3, backoff_ms = 100, backoff_max_ms = 1000 }}
 "#,

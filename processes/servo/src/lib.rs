@@ -111,12 +111,16 @@ pub fn run(ctx: &mut Context) -> anyhow::Result<()> {
     let st_period = ctx.hist.stage("period_error")?;
     let st_age = ctx.hist.stage("action_age")?;
     let st_cycle = ctx.hist.stage("cycle")?;
+    // Connecting (RTDE negotiation, the control program's upload) runs on a helper thread: its
+    // own stage, never in `cycle`.
+    let st_connect = ctx.hist.stage("connect")?;
+    let st_plan = ctx.hist.stage("plan")?;
     // The loop records; a helper thread writes the files (no file I/O on the 2 ms path).
     let set = std::mem::replace(&mut ctx.hist, StageHistograms::new("servo", None)?);
     let mut hist = RtHistograms::new(set)?;
     let has_robot = cfg.robot_host != "none";
     if has_robot {
-        return run_robot(ctx, actions, status, heartbeat, flush, status_every, hist, [st_period, st_age, st_cycle]);
+        return run_robot(ctx, actions, status, heartbeat, flush, status_every, hist, [st_period, st_age, st_cycle, st_connect, st_plan]);
     }
     heartbeat.set(HealthState::NoRobot, "robot_host = none");
     let max_age_ns = cfg.max_observation_age_ms * 1_000_000;
@@ -237,6 +241,9 @@ mod tests {
 enum Mode {
     /// Holding where the arm is (the observation pose after a completed action).
     Idle,
+    /// An accepted action being planned (IK, the min-jerk path, joint-limit fitting) on a helper
+    /// thread; the arm holds. The loop takes over the finished plan.
+    Planning { job: std::thread::JoinHandle<Result<robot::Execution, robot::LinkError>>, source: usize, incarnation: u64, started_ns: u64 },
     /// Running an action of `source`'s incarnation `incarnation` (its header's).
     Executing { exec: robot::Execution, source: usize, incarnation: u64 },
     /// Decelerating along the current path after `why`; then holding, or (the action's source
@@ -290,7 +297,7 @@ fn run_robot(
     mut flush: Every,
     mut status_every: Every,
     mut hist: RtHistograms,
-    [st_period, st_age, st_cycle]: [hitch_telemetry::StageId; 3],
+    [st_period, st_age, st_cycle, st_connect, st_plan]: [hitch_telemetry::StageId; 5],
 ) -> anyhow::Result<()> {
     use robot::{Command, RobotLink};
     use shared_types::{HeartbeatV3, RobotStateV2};
@@ -307,6 +314,9 @@ fn run_robot(
     let mut last_seen_ns = [0u64; SOURCES];
     let mut link: Option<RobotLink> = None;
     let mut next_connect_ns = 0u64;
+    // A connection being made off the loop: (thread, when it started).
+    let mut connecting: Option<std::thread::JoinHandle<Result<RobotLink, robot::LinkError>>> = None;
+    let mut connect_started_ns = 0u64;
     let mut mode = Mode::Idle;
     let mut last = LastAction { seq: 0, frame_seq: 0, t_capture_ns: 0, outcome: ExecOutcome::None, reason: ExecReason::None };
     let mut last_completed = 0u64;
@@ -375,7 +385,7 @@ fn run_robot(
             }
             // A beat under the running action's source id from another incarnation: the sender
             // died and its successor is up (a restart faster than the heartbeat timeout).
-            if let Mode::Executing { source, incarnation, .. } = &mode {
+            if let Mode::Executing { source, incarnation, .. } | Mode::Planning { source, incarnation, .. } = &mode {
                 if id == *source && h.header.incarnation != *incarnation {
                     source_replaced = true;
                 }
@@ -384,18 +394,38 @@ fn run_robot(
 
         // The link: (re)connect when down; a stale or broken link ends any motion at once (the
         // control program's watchdog stops the arm when our writes stop).
-        if link.is_none() && now >= next_connect_ns {
-            match RobotLink::connect(&cfg.robot_host, cfg.rtde_port, cfg.script_port, std::time::Duration::from_secs(2)) {
-                Ok(l) => {
-                    heartbeat.set(HealthState::Ok, "controller connected");
-                    link = Some(l);
-                    timer = PeriodicTimer::new(1_000_000_000 / cfg.rate_hz as u64)?.with_spin_ns(cfg.spin_us * 1_000);
+        // Connecting blocks (TCP, RTDE negotiation, the program's upload: up to its 2 s timeout),
+        // so a helper thread does it and the loop takes over the finished link; meanwhile the
+        // loop goes on (heartbeats, actions rejected with `RtdeLost`, the watchdog).
+        if link.is_none() {
+            if connecting.as_ref().is_some_and(|h| h.is_finished()) {
+                let done = connecting.take().map(|h| h.join());
+                hist.record(st_connect, monotonic_ns().saturating_sub(connect_started_ns));
+                match done {
+                    Some(Ok(Ok(l))) => {
+                        heartbeat.set(HealthState::Ok, "controller connected");
+                        link = Some(l);
+                        timer = PeriodicTimer::new(1_000_000_000 / cfg.rate_hz as u64)?.with_spin_ns(cfg.spin_us * 1_000);
+                    }
+                    Some(Ok(Err(e))) => {
+                        heartbeat.set(HealthState::Fault, &format!("controller: {e}"));
+                        heartbeat.errors += 1;
+                        next_connect_ns = monotonic_ns() + 1_000_000_000;
+                    }
+                    _ => {
+                        heartbeat.set(HealthState::Fault, "controller: the connecting thread panicked");
+                        heartbeat.errors += 1;
+                        next_connect_ns = monotonic_ns() + 1_000_000_000;
+                    }
                 }
-                Err(e) => {
-                    heartbeat.set(HealthState::Fault, &format!("controller: {e}"));
-                    heartbeat.errors += 1;
-                    next_connect_ns = monotonic_ns() + 1_000_000_000;
-                }
+            } else if connecting.is_none() && now >= next_connect_ns {
+                let (host, rtde_port, script_port) = (cfg.robot_host.clone(), cfg.rtde_port, cfg.script_port);
+                connect_started_ns = monotonic_ns();
+                connecting = Some(
+                    std::thread::Builder::new()
+                        .name("servo-connect".into())
+                        .spawn(move || RobotLink::connect(&host, rtde_port, script_port, std::time::Duration::from_secs(2)))?,
+                );
             }
         }
         let mut lost = wait_failed;
@@ -437,18 +467,19 @@ fn run_robot(
                 (Mode::Idle, Some(l)) => {
                     let p = a.pick_position_base_m.map(f64::from);
                     let q = a.place_position_base_m.map(f64::from);
-                    robot::Execution::new(&model, &l.state, p, f64::from(a.grasp_yaw_rad), f64::from(a.rotation_theta_rad), q, &params).map_err(|e| match e {
-                        robot::LinkError::Plan(motion::PlanError::OutsideWorkspace { .. }) => ExecReason::OutsideWorkspace,
-                        robot::LinkError::Plan(motion::PlanError::NonFinite) => ExecReason::NonFinite,
-                        _ => ExecReason::Unreachable,
-                    })
+                    let (state, yaw, theta) = (l.state, f64::from(a.grasp_yaw_rad), f64::from(a.rotation_theta_rad));
+                    // A thread per accepted action (seconds apart), never per cycle.
+                    std::thread::Builder::new()
+                        .name("servo-plan".into())
+                        .spawn(move || robot::Execution::new(&model, &state, p, yaw, theta, q, &params))
+                        .map_err(|_| ExecReason::Unreachable)
                 }
                 _ => Err(ExecReason::Busy),
             });
             match verdict {
-                Ok(exec) => {
+                Ok(job) => {
                     last = LastAction { outcome: ExecOutcome::InProgress, reason: ExecReason::None, ..answer(ExecReason::None) };
-                    mode = Mode::Executing { exec, source: a.header.source as usize, incarnation: a.header.incarnation };
+                    mode = Mode::Planning { job, source: a.header.source as usize, incarnation: a.header.incarnation, started_ns: now };
                     source_replaced = false;
                     t_settled_ns = 0;
                 }
@@ -470,6 +501,43 @@ fn run_robot(
                     phase = ExecPhase::Idle;
                     if st.still() && t_settled_ns == 0 && last.outcome != ExecOutcome::InProgress {
                         t_settled_ns = monotonic_ns();
+                    }
+                    Command::hold(st.gripper_closed())
+                }
+                Mode::Planning { job, .. } if !job.is_finished() => {
+                    phase = ExecPhase::Idle;
+                    Command::hold(st.gripper_closed())
+                }
+                Mode::Planning { .. } => {
+                    let Mode::Planning { job, source, incarnation, started_ns } = std::mem::replace(&mut mode, Mode::Idle) else { unreachable!() };
+                    hist.record(st_plan, monotonic_ns().saturating_sub(started_ns));
+                    let src_age = now.saturating_sub(last_seen_ns[source.min(SOURCES - 1)]);
+                    let reject = |last: &mut LastAction, reason| {
+                        last.outcome = ExecOutcome::Rejected;
+                        last.reason = reason;
+                    };
+                    match job.join() {
+                        // Nothing has moved yet: a source that died meanwhile gets its action
+                        // failed without a recovery.
+                        Ok(Ok(_)) if source_replaced => {
+                            last.outcome = ExecOutcome::Failed;
+                            last.reason = ExecReason::SourceRestarted;
+                        }
+                        Ok(Ok(_)) if src_age > hb_timeout_ns => {
+                            last.outcome = ExecOutcome::Failed;
+                            last.reason = ExecReason::HeartbeatTimeout;
+                        }
+                        Ok(Ok(_)) if st.protective_stop() => {
+                            last.outcome = ExecOutcome::Failed;
+                            last.reason = ExecReason::ProtectiveStop;
+                        }
+                        Ok(Ok(exec)) => mode = Mode::Executing { exec, source, incarnation },
+                        Ok(Err(robot::LinkError::Plan(motion::PlanError::OutsideWorkspace { .. }))) => reject(&mut last, ExecReason::OutsideWorkspace),
+                        Ok(Err(robot::LinkError::Plan(motion::PlanError::NonFinite))) => reject(&mut last, ExecReason::NonFinite),
+                        Ok(Err(_)) | Err(_) => reject(&mut last, ExecReason::Unreachable),
+                    }
+                    if matches!(mode, Mode::Idle) {
+                        t_settled_ns = 0;
                     }
                     Command::hold(st.gripper_closed())
                 }
