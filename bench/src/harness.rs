@@ -137,6 +137,9 @@ pub struct Ratio {
     /// median, so that the machine drifting during one round does not move it.
     #[serde(default)]
     pub rounds: Vec<f64>,
+    /// Why the ratio is not guarded (None: guarded, or at the p50 floor).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub unguarded: Option<String>,
 }
 
 fn yes() -> bool {
@@ -160,8 +163,8 @@ pub struct Skipped {
 pub struct Results {
     pub entries: Vec<Entry>,
     pub skipped: Vec<Skipped>,
-    /// (ours entry name, peer entry name, peer impl).
-    pairs: Vec<(String, String, String)>,
+    /// (ours entry name, peer entry name, peer impl, why it is reported but not guarded).
+    pairs: Vec<(String, String, String, Option<String>)>,
     /// Notes for the report (settings, sanity lines).
     pub notes: Vec<String>,
     /// Per-round ratios of the rounds absorbed so far, by (stage, peer).
@@ -186,7 +189,13 @@ impl Results {
     /// Ours (entry `name`, impl `ours`) is compared with `peer_impl` at `peer_name` (usually the
     /// same name).
     pub fn pair(&mut self, name: &str, peer_name: &str, peer_impl: &str) {
-        self.pairs.push((name.to_string(), peer_name.to_string(), peer_impl.to_string()));
+        self.pairs.push((name.to_string(), peer_name.to_string(), peer_impl.to_string(), None));
+    }
+
+    /// A ratio that is reported but never guarded, and why (a measurement too noisy on this kind
+    /// of machine for the guard's factor to mean a regression).
+    pub fn pair_unguarded(&mut self, name: &str, peer_name: &str, peer_impl: &str, why: &str) {
+        self.pairs.push((name.to_string(), peer_name.to_string(), peer_impl.to_string(), Some(why.to_string())));
     }
 
     pub fn find(&self, name: &str, impl_: &str) -> Option<&Entry> {
@@ -223,8 +232,10 @@ impl Results {
                 self.pairs.push(p);
             }
         }
+        // A stage's settings once (later rounds repeat them, with their own load times).
+        let key = |n: &str| n.chars().take(40).collect::<String>();
         for n in round.notes {
-            if !self.notes.contains(&n) {
+            if !self.notes.iter().any(|m| key(m) == key(&n)) {
                 self.notes.push(n);
             }
         }
@@ -232,12 +243,19 @@ impl Results {
 
     pub fn ratios(&self) -> Vec<Ratio> {
         let mut out = Vec::new();
-        for (name, peer_name, peer) in &self.pairs {
+        for (name, peer_name, peer, why) in &self.pairs {
             if let Some(rs) = self.round_ratios.get(&(name.clone(), peer.clone())) {
                 let mut v: Vec<f64> = rs.iter().map(|r| r.0).collect();
                 v.sort_by(f64::total_cmp);
                 let median = if v.len() % 2 == 1 { v[v.len() / 2] } else { 0.5 * (v[v.len() / 2 - 1] + v[v.len() / 2]) };
-                out.push(Ratio { stage: name.clone(), peer: peer.clone(), ratio_p50: median, guarded: rs.iter().all(|r| r.1), rounds: rs.iter().map(|r| r.0).collect() });
+                out.push(Ratio {
+                    stage: name.clone(),
+                    peer: peer.clone(),
+                    ratio_p50: median,
+                    guarded: why.is_none() && rs.iter().all(|r| r.1),
+                    rounds: rs.iter().map(|r| r.0).collect(),
+                    unguarded: why.clone(),
+                });
                 continue;
             }
             if let (Some(o), Some(p)) = (self.find(name, "ours"), self.find(peer_name, peer)) {
@@ -246,8 +264,9 @@ impl Results {
                     stage: name.clone(),
                     peer: peer.clone(),
                     ratio_p50: op as f64 / pp as f64,
-                    guarded: op >= GUARD_FLOOR_NS && pp >= GUARD_FLOOR_NS,
+                    guarded: why.is_none() && op >= GUARD_FLOOR_NS && pp >= GUARD_FLOOR_NS,
                     rounds: Vec::new(),
+                    unguarded: why.clone(),
                 });
             }
         }
@@ -310,7 +329,8 @@ pub fn guard(current: &[Ratio], baseline: &Baseline, baseline_path: &str, factor
     let mut unguarded = Vec::new();
     for r in current {
         if !r.guarded {
-            unguarded.push(format!("{} / {} (a p50 below {} ns)", r.stage, r.peer, GUARD_FLOOR_NS));
+            let why = r.unguarded.clone().unwrap_or_else(|| format!("a p50 below {GUARD_FLOOR_NS} ns"));
+            unguarded.push(format!("{} / {} ({why})", r.stage, r.peer));
             continue;
         }
         match baseline.ratios.iter().find(|b| b.stage == r.stage && b.peer == r.peer) {
@@ -510,7 +530,7 @@ pub fn report(info: &RunInfo, res: &Results, ratios: &[Ratio], guard: Option<&Gu
         if guard.is_some() {
             match by.get(&(r.stage.clone(), r.peer.clone())) {
                 Some(c) => s.push_str(&format!(" {:.3} | {:.2}× | {} |", c.baseline_ratio_p50, c.change, if c.flagged { "**REGRESSION**" } else { "ok" })),
-                None if !r.guarded => s.push_str(" – | – | not guarded (p50 < 1 µs) |"),
+                None if !r.guarded => s.push_str(&format!(" – | – | not guarded ({}) |", r.unguarded.as_deref().unwrap_or("p50 < 1 µs"))),
                 None => s.push_str(" – | – | not in baseline |"),
             }
         }
@@ -588,13 +608,13 @@ mod tests {
     #[test]
     fn guard_trips_on_a_ratio_worse_than_the_factor_only() {
         let b = baseline(vec![
-            Ratio { stage: "a".into(), peer: "p".into(), ratio_p50: 0.1, guarded: true, rounds: vec![] },
-            Ratio { stage: "b".into(), peer: "p".into(), ratio_p50: 0.5, guarded: true, rounds: vec![] },
+            Ratio { stage: "a".into(), peer: "p".into(), ratio_p50: 0.1, guarded: true, rounds: vec![], unguarded: None },
+            Ratio { stage: "b".into(), peer: "p".into(), ratio_p50: 0.5, guarded: true, rounds: vec![], unguarded: None },
         ]);
         let cur = vec![
-            Ratio { stage: "a".into(), peer: "p".into(), ratio_p50: 0.2, guarded: true, rounds: vec![] },  // 2× worse
-            Ratio { stage: "b".into(), peer: "p".into(), ratio_p50: 0.6, guarded: true, rounds: vec![] },  // 1.2×: within
-            Ratio { stage: "c".into(), peer: "p".into(), ratio_p50: 9.0, guarded: true, rounds: vec![] },  // new: unguarded
+            Ratio { stage: "a".into(), peer: "p".into(), ratio_p50: 0.2, guarded: true, rounds: vec![], unguarded: None },  // 2× worse
+            Ratio { stage: "b".into(), peer: "p".into(), ratio_p50: 0.6, guarded: true, rounds: vec![], unguarded: None },  // 1.2×: within
+            Ratio { stage: "c".into(), peer: "p".into(), ratio_p50: 9.0, guarded: true, rounds: vec![], unguarded: None },  // new: unguarded
         ];
         let g = guard(&cur, &b, "base.json", GUARD_FACTOR);
         let f = g.flagged();
@@ -603,10 +623,10 @@ mod tests {
         assert!((f[0].change - 2.0).abs() < 1e-9);
         assert_eq!(g.unguarded, vec!["c / p (not in the baseline)".to_string()]);
         // A ratio at the timer floor is reported, not guarded.
-        let g = guard(&[Ratio { stage: "a".into(), peer: "p".into(), ratio_p50: 50.0, guarded: false, rounds: vec![] }], &b, "base.json", GUARD_FACTOR);
+        let g = guard(&[Ratio { stage: "a".into(), peer: "p".into(), ratio_p50: 50.0, guarded: false, rounds: vec![], unguarded: None }], &b, "base.json", GUARD_FACTOR);
         assert!(g.flagged().is_empty() && g.checks.is_empty() && g.unguarded.len() == 1);
         // A NaN ratio (a broken measurement) is flagged, never passed.
-        let g = guard(&[Ratio { stage: "b".into(), peer: "p".into(), ratio_p50: f64::NAN, guarded: true, rounds: vec![] }], &b, "base.json", GUARD_FACTOR);
+        let g = guard(&[Ratio { stage: "b".into(), peer: "p".into(), ratio_p50: f64::NAN, guarded: true, rounds: vec![], unguarded: None }], &b, "base.json", GUARD_FACTOR);
         assert_eq!(g.flagged().len(), 1);
     }
 

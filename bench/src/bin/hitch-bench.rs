@@ -113,7 +113,7 @@ fn run() -> anyhow::Result<ExitCode> {
             x.with_context(|| format!("stage {name}"))
         };
         if want("bus") {
-            let b = stages::bus::BusOpts { samples: if a.quick { 150 } else { 600 }, rate_hz: 200.0, pin: true };
+            let b = stages::bus::BusOpts { samples: if a.quick { 120 } else { 600 }, rate_hz: 200.0, pin: true };
             step("bus", stages::bus::run(&mut r, &b))?;
         }
         if want("perception") {

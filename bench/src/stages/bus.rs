@@ -327,7 +327,14 @@ pub fn run(res: &mut Results, args: &BusOpts) -> anyhow::Result<()> {
             res.add(&name, if t == "uds" { "uds-serde" } else { "ours" }, series, extra);
         }
         let n = format!("bus/{}", human(size));
-        res.pair(&n, &n, "uds-serde");
+        if size < 1_000_000 {
+            // Both sides wake a sleeping subscriber: the ratio is two scheduler wake-ups, whose
+            // median moved 1.3-1.6x between four --quick runs on the 2-core VM (bench/README.md),
+            // more than the guard's 1.5x can tell from a regression. The 1.5 MB copy is guarded.
+            res.pair_unguarded(&n, &n, "uds-serde", "wake-up bound: run-to-run spread 1.3-1.6x here");
+        } else {
+            res.pair(&n, &n, "uds-serde");
+        }
         res.pair(&format!("{n}/poll"), &n, "uds-serde");
     }
     Ok(())

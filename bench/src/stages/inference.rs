@@ -23,7 +23,7 @@ pub fn run(res: &mut Results, opts: &Opts) -> anyhow::Result<()> {
     let space = ActionSpace::from_config(&cfg.policy);
     // One core for every implementation (the inference process's budget beside the servo).
     let _ = rt_config::rt::apply(&rt_config::RtConfig { priority: 0, cpus: vec![1], lock_memory: false });
-    let reps = if opts.quick { 30 } else { 60 };
+    let reps = if opts.quick { 25 } else { 60 };
     let k = opts.repeat("inference");
     let t0 = std::time::Instant::now();
     let mut m = PolicyModel::load(&opts.model, &cfg.inference.onnxruntime_library, &space)?;

@@ -447,3 +447,72 @@ pub fn execute_once(host: &str, rtde_port: u16, script_port: u16, model: &UrMode
     }
     result
 }
+
+#[cfg(test)]
+mod control_program {
+    //! The program the servo uploads (`hitch_rtde::CONTROL_SCRIPT`, the file itself) against the
+    //! register layout this client writes and reads: every register the script touches is the
+    //! one the recipe names at that place, the command codes are the client's, and the
+    //! keep-alive is echoed where the client reads it.
+    use super::*;
+
+    fn script_lines() -> Vec<&'static str> {
+        hitch_rtde::CONTROL_SCRIPT.lines().map(str::trim).filter(|l| !l.starts_with('#')).collect()
+    }
+
+    fn count(pat: &str) -> usize {
+        script_lines().iter().map(|l| l.matches(pat).count()).sum()
+    }
+
+    #[test]
+    fn the_script_reads_and_writes_the_registers_of_the_client_recipes() {
+        let s = script_lines().join("\n");
+        // Inputs, in recipe order: cmd, gripper, keep-alive, q0..q5, lookahead, gain, decel.
+        assert_eq!(INPUTS[0], format!("input_int_register_{}", reg::CMD));
+        assert_eq!(INPUTS[1], format!("input_int_register_{}", reg::GRIPPER));
+        assert_eq!(INPUTS[2], format!("input_int_register_{}", reg::KEEPALIVE));
+        for j in 0..6 {
+            assert_eq!(INPUTS[3 + j], format!("input_double_register_{}", reg::Q0 + j as u16));
+        }
+        assert_eq!(INPUTS[9], format!("input_double_register_{}", reg::LOOKAHEAD));
+        assert_eq!(INPUTS[10], format!("input_double_register_{}", reg::GAIN));
+        assert_eq!(INPUTS[11], format!("input_double_register_{}", reg::STOP_DECEL));
+        assert!(s.contains(&format!("cmd = read_input_integer_register({})", reg::CMD)), "{s}");
+        assert!(s.contains(&format!("g = read_input_integer_register({})", reg::GRIPPER)));
+        let q: Vec<String> = (0..6).map(|j| format!("read_input_float_register({})", reg::Q0 + j)).collect();
+        assert!(s.contains(&format!("q = [{}]", q.join(", "))), "the joint target registers: {s}");
+        assert!(s.contains(&format!("servoj(q, 0, 0, 0.002, read_input_float_register({}), read_input_float_register({}))", reg::LOOKAHEAD, reg::GAIN)));
+        assert!(s.contains(&format!("stopj(read_input_float_register({}))", reg::STOP_DECEL)));
+        // Command codes.
+        assert!(s.contains(&format!("if cmd == {}:", reg::CMD_SERVO)));
+        assert!(s.contains(&format!("elif cmd == {}:", reg::CMD_STOP)));
+        assert!(s.contains(&format!("elif cmd == {}:", reg::CMD_QUIT)));
+        // The keep-alive: the controller's watchdog on the register the client counts, at the
+        // client's rate limit; the echo where the client reads it (OUTPUTS[9]).
+        assert!(s.contains(&format!("rtde_set_watchdog(\"input_int_register_{}\", {}, \"stop\")", reg::KEEPALIVE, reg::WATCHDOG_HZ)));
+        assert!(s.contains(&format!("write_output_integer_register({}, read_input_integer_register({}))", reg::OUT_KEEPALIVE_ECHO, reg::KEEPALIVE)));
+        assert_eq!(OUTPUTS[8], format!("output_int_register_{}", reg::OUT_RUNNING));
+        assert_eq!(OUTPUTS[9], format!("output_int_register_{}", reg::OUT_KEEPALIVE_ECHO));
+        assert!(s.contains(&format!("write_output_integer_register({}, 1)", reg::OUT_RUNNING)) && s.contains(&format!("write_output_integer_register({}, 0)", reg::OUT_RUNNING)));
+        // No register outside the client's recipes.
+        for (pat, allowed) in [
+            ("read_input_integer_register(", vec![reg::CMD, reg::GRIPPER, reg::KEEPALIVE]),
+            ("read_input_float_register(", (reg::Q0..=reg::STOP_DECEL).collect::<Vec<_>>()),
+            ("write_output_integer_register(", vec![reg::OUT_RUNNING, reg::OUT_KEEPALIVE_ECHO]),
+        ] {
+            for l in script_lines() {
+                for part in l.split(pat).skip(1) {
+                    let n: u16 = part.split(|c: char| !c.is_ascii_digit()).next().unwrap().parse().unwrap();
+                    assert!(allowed.contains(&n), "{pat}{n}) is not in the client's layout: {l}");
+                }
+            }
+        }
+        assert_eq!(count("read_input_float_register("), 9);
+    }
+
+    #[test]
+    fn the_program_is_named_as_the_client_starts_it() {
+        assert!(hitch_rtde::CONTROL_SCRIPT.starts_with(&format!("def {}():", hitch_rtde::CONTROL_PROGRAM_NAME)));
+        assert!(hitch_rtde::CONTROL_SCRIPT.trim_end().ends_with("end"));
+    }
+}
