@@ -13,6 +13,7 @@
 
 pub mod motion;
 pub mod robot;
+pub mod stall_probe;
 
 use hitch_bus::{shutdown_requested, Publisher};
 use hitch_runtime::{Context, Every};
@@ -317,6 +318,10 @@ fn run_robot(
     // A connection being made off the loop: (thread, when it started).
     let mut connecting: Option<std::thread::JoinHandle<Result<RobotLink, robot::LinkError>>> = None;
     let mut connect_started_ns = 0u64;
+    // Cycles over the period, and the gaps a probe thread on another CPU saw: a long cycle
+    // inside a gap was the machine's stall, not the servo's (written at exit).
+    let long_cycles = stall_probe::IntervalLog::default();
+    let probe = stall_probe::Probe::start(200_000, 1_000_000, cfg.rt.cpus.clone()).ok();
     let mut mode = Mode::Idle;
     let mut last = LastAction { seq: 0, frame_seq: 0, t_capture_ns: 0, outcome: ExecOutcome::None, reason: ExecReason::None };
     let mut last_completed = 0u64;
@@ -420,12 +425,12 @@ fn run_robot(
                 }
             } else if connecting.is_none() && now >= next_connect_ns {
                 let (host, rtde_port, script_port) = (cfg.robot_host.clone(), cfg.rtde_port, cfg.script_port);
+                let cpus = cfg.rt.cpus.clone();
                 connect_started_ns = monotonic_ns();
-                connecting = Some(
-                    std::thread::Builder::new()
-                        .name("servo-connect".into())
-                        .spawn(move || RobotLink::connect(&host, rtde_port, script_port, std::time::Duration::from_secs(2)))?,
-                );
+                connecting = Some(std::thread::Builder::new().name("servo-connect".into()).spawn(move || {
+                    stall_probe::leave_the_loop(&cpus);
+                    RobotLink::connect(&host, rtde_port, script_port, std::time::Duration::from_secs(2))
+                })?);
             }
         }
         let mut lost = wait_failed;
@@ -469,9 +474,13 @@ fn run_robot(
                     let q = a.place_position_base_m.map(f64::from);
                     let (state, yaw, theta) = (l.state, f64::from(a.grasp_yaw_rad), f64::from(a.rotation_theta_rad));
                     // A thread per accepted action (seconds apart), never per cycle.
+                    let cpus = cfg.rt.cpus.clone();
                     std::thread::Builder::new()
                         .name("servo-plan".into())
-                        .spawn(move || robot::Execution::new(&model, &state, p, yaw, theta, q, &params))
+                        .spawn(move || {
+                            stall_probe::leave_the_loop(&cpus);
+                            robot::Execution::new(&model, &state, p, yaw, theta, q, &params)
+                        })
                         .map_err(|_| ExecReason::Unreachable)
                 }
                 _ => Err(ExecReason::Busy),
@@ -659,9 +668,29 @@ fn run_robot(
         }
         heartbeat.errors = heartbeat.errors.max(missed_total);
         let _ = heartbeat.tick(now);
-        hist.record(st_cycle, monotonic_ns().saturating_sub(woke_ns));
+        let end_ns = monotonic_ns();
+        hist.record(st_cycle, end_ns.saturating_sub(woke_ns));
+        if end_ns.saturating_sub(woke_ns) > period_ns {
+            long_cycles.push(woke_ns, end_ns);
+        }
         if flush.due(now) {
             hist.hand_over();
+        }
+    }
+    if let Some(p) = probe {
+        let (cycles, gaps) = (long_cycles.snapshot(), p.gaps.snapshot());
+        let stalled = stall_probe::matched(&cycles, &gaps, 0);
+        let v = serde_json::json!({
+            "cycles_over_period": long_cycles.total(),
+            "kept": cycles.len(),
+            "during_a_probe_gap": stalled,
+            "servo_own": cycles.len() - stalled,
+            "probe_gaps_over_1ms": p.gaps.total(),
+            "period_ns": period_ns,
+        });
+        eprintln!("hitch-servo: cycles over {} ms: {} ({} during a machine stall the probe saw, {} the servo's own); probe gaps > 1 ms: {}", period_ns / 1_000_000, long_cycles.total(), stalled, cycles.len() - stalled, p.gaps.total());
+        if let Some(d) = &ctx.run_dir {
+            let _ = std::fs::write(d.join(format!("servo_cycles.{}.json", std::process::id())), v.to_string());
         }
     }
     // Shutdown: decelerate to a stop (at most 1 s), then end the control program.
