@@ -322,6 +322,9 @@ fn run_robot(
     // inside a gap was the machine's stall, not the servo's (written at exit).
     let long_cycles = stall_probe::IntervalLog::default();
     let probe = stall_probe::Probe::start(200_000, 1_000_000, cfg.rt.cpus.clone()).ok();
+    // The loop's CPUs, for its helper threads (an Arc: handing it over copies no list).
+    let loop_cpus: std::sync::Arc<[usize]> = cfg.rt.cpus.clone().into();
+    let robot_host: std::sync::Arc<str> = cfg.robot_host.as_str().into();
     let mut mode = Mode::Idle;
     let mut last = LastAction { seq: 0, frame_seq: 0, t_capture_ns: 0, outcome: ExecOutcome::None, reason: ExecReason::None };
     let mut last_completed = 0u64;
@@ -424,8 +427,9 @@ fn run_robot(
                     }
                 }
             } else if connecting.is_none() && now >= next_connect_ns {
-                let (host, rtde_port, script_port) = (cfg.robot_host.clone(), cfg.rtde_port, cfg.script_port);
-                let cpus = cfg.rt.cpus.clone();
+                // A thread per connection attempt (at most one a second), never per cycle.
+                let (host, rtde_port, script_port) = (robot_host.clone(), cfg.rtde_port, cfg.script_port);
+                let cpus = loop_cpus.clone();
                 connect_started_ns = monotonic_ns();
                 connecting = Some(std::thread::Builder::new().name("servo-connect".into()).spawn(move || {
                     stall_probe::leave_the_loop(&cpus);
@@ -474,7 +478,7 @@ fn run_robot(
                     let q = a.place_position_base_m.map(f64::from);
                     let (state, yaw, theta) = (l.state, f64::from(a.grasp_yaw_rad), f64::from(a.rotation_theta_rad));
                     // A thread per accepted action (seconds apart), never per cycle.
-                    let cpus = cfg.rt.cpus.clone();
+                    let cpus = loop_cpus.clone();
                     std::thread::Builder::new()
                         .name("servo-plan".into())
                         .spawn(move || {
@@ -518,35 +522,37 @@ fn run_robot(
                     Command::hold(st.gripper_closed())
                 }
                 Mode::Planning { .. } => {
-                    let Mode::Planning { job, source, incarnation, started_ns } = std::mem::replace(&mut mode, Mode::Idle) else { unreachable!() };
-                    hist.record(st_plan, monotonic_ns().saturating_sub(started_ns));
-                    let src_age = now.saturating_sub(last_seen_ns[source.min(SOURCES - 1)]);
-                    let reject = |last: &mut LastAction, reason| {
-                        last.outcome = ExecOutcome::Rejected;
-                        last.reason = reason;
-                    };
-                    match job.join() {
-                        // Nothing has moved yet: a source that died meanwhile gets its action
-                        // failed without a recovery.
-                        Ok(Ok(_)) if source_replaced => {
-                            last.outcome = ExecOutcome::Failed;
-                            last.reason = ExecReason::SourceRestarted;
+                    // The plan is the loop's again (the match guard above saw the job finished).
+                    if let Mode::Planning { job, source, incarnation, started_ns } = std::mem::replace(&mut mode, Mode::Idle) {
+                        hist.record(st_plan, monotonic_ns().saturating_sub(started_ns));
+                        let src_age = now.saturating_sub(last_seen_ns[source.min(SOURCES - 1)]);
+                        let reject = |last: &mut LastAction, reason| {
+                            last.outcome = ExecOutcome::Rejected;
+                            last.reason = reason;
+                        };
+                        match job.join() {
+                            // Nothing has moved yet: a source that died meanwhile gets its action
+                            // failed without a recovery.
+                            Ok(Ok(_)) if source_replaced => {
+                                last.outcome = ExecOutcome::Failed;
+                                last.reason = ExecReason::SourceRestarted;
+                            }
+                            Ok(Ok(_)) if src_age > hb_timeout_ns => {
+                                last.outcome = ExecOutcome::Failed;
+                                last.reason = ExecReason::HeartbeatTimeout;
+                            }
+                            Ok(Ok(_)) if st.protective_stop() => {
+                                last.outcome = ExecOutcome::Failed;
+                                last.reason = ExecReason::ProtectiveStop;
+                            }
+                            Ok(Ok(exec)) => mode = Mode::Executing { exec, source, incarnation },
+                            Ok(Err(robot::LinkError::Plan(motion::PlanError::OutsideWorkspace { .. }))) => reject(&mut last, ExecReason::OutsideWorkspace),
+                            Ok(Err(robot::LinkError::Plan(motion::PlanError::NonFinite))) => reject(&mut last, ExecReason::NonFinite),
+                            Ok(Err(_)) | Err(_) => reject(&mut last, ExecReason::Unreachable),
                         }
-                        Ok(Ok(_)) if src_age > hb_timeout_ns => {
-                            last.outcome = ExecOutcome::Failed;
-                            last.reason = ExecReason::HeartbeatTimeout;
+                        if matches!(mode, Mode::Idle) {
+                            t_settled_ns = 0;
                         }
-                        Ok(Ok(_)) if st.protective_stop() => {
-                            last.outcome = ExecOutcome::Failed;
-                            last.reason = ExecReason::ProtectiveStop;
-                        }
-                        Ok(Ok(exec)) => mode = Mode::Executing { exec, source, incarnation },
-                        Ok(Err(robot::LinkError::Plan(motion::PlanError::OutsideWorkspace { .. }))) => reject(&mut last, ExecReason::OutsideWorkspace),
-                        Ok(Err(robot::LinkError::Plan(motion::PlanError::NonFinite))) => reject(&mut last, ExecReason::NonFinite),
-                        Ok(Err(_)) | Err(_) => reject(&mut last, ExecReason::Unreachable),
-                    }
-                    if matches!(mode, Mode::Idle) {
-                        t_settled_ns = 0;
                     }
                     Command::hold(st.gripper_closed())
                 }
