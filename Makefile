@@ -1,7 +1,7 @@
 # The two commands of the README. Both set the project up first (scripts/setup.sh: pinned
 # Python packages in .venv, ONNX Runtime and MuJoCo libraries in .native/), idempotently.
 
-.PHONY: run test setup bench train ablations eval fault
+.PHONY: run test setup bench train ablations eval fault fuzz
 
 ## The main job: the full process set, printing its latency summary.
 run:
@@ -46,10 +46,15 @@ eval:
 	cargo build --release --locked -p hitch
 	./target/release/hitch eval --trials $(TRIALS) --seed 10001 --out runs/eval/model
 
-## The fault suite: the action source (expert, then inference) SIGKILLed mid-action 20 times
-## each under the launcher's restart policy (CI runs 3 each).
-FAULT_KILLS ?= 20
+## Fault injection (docs/faults.md): every fault FAULT_RUNS times, each on a fresh process set
+## (release binaries), the fault x outcome table in runs/faults/report.md (CI runs 2 per fault).
+FAULT_RUNS ?= 20
 fault:
 	./scripts/setup.sh
-	cargo build --locked --workspace --bins
-	HITCH_FAULT_KILLS=$(FAULT_KILLS) IOX2_LOG_LEVEL=Error cargo test --locked -p hitch_tests --test source_restart -- --nocapture --test-threads 1
+	cargo build --release --locked --workspace --bins
+	IOX2_LOG_LEVEL=Error ./target/release/hitch faults --runs $(FAULT_RUNS) --out runs/faults
+
+## Coverage-guided fuzzing (docs/fuzzing.md): 10 M executions of each target, new coverage kept
+## in fuzz/corpus/ (CI runs 12 s per target).
+fuzz:
+	FUZZ_RUNS=10000000 FUZZ_MERGE=1 ./scripts/fuzz.sh 0

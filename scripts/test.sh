@@ -13,3 +13,8 @@ cargo test --locked --workspace
 # guarded against bench/baseline.json; release, because the ratios guard the optimised code.
 cargo build --locked --release -p hitch -p hitch_bench
 ./target/release/hitch bench --quick --out target/bench-quick
+# Fault injection (docs/faults.md): every fault twice on fresh process sets, judged from outside
+# (the debug binaries built above; `make fault` runs 20 each on release ones).
+./target/debug/hitch faults --runs 2 --out target/faults-ci
+# Coverage-guided fuzzing (docs/fuzzing.md): each target 12 s from its committed corpus.
+./scripts/fuzz.sh 12

@@ -11,7 +11,9 @@ use crate::cell::ActionOutcome;
 use crate::episode::Executed;
 use hitch_rtde::server::{Server, ServerConfig};
 use hitch_servo::motion::MotionParams;
-use hitch_servo::robot::{Command, Execution, LinkError, RobotLink};
+use hitch_servo::robot::{Command, LinkError, RobotLink};
+use hitch_servo::servo_core::{CoreConfig, Offer, PlanRequest, ServoCore};
+use shared_types::ExecOutcome;
 use hitch_sim::controller::{Controller, ControllerConfig};
 use hitch_sim::world::{GraspState, World, WorldError};
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -41,7 +43,12 @@ enum ToServo {
     Quit,
 }
 
-/// The servo side: connects, then answers every state package with one command.
+/// The source id the cell's servo side offers its actions under (it is their only source).
+const CELL_SOURCE: usize = shared_types::ProcessId::Tool as usize;
+
+/// The servo side: connects, then answers every state package with the command of the servo
+/// core ([`ServoCore`], the servo process's own), planning inline (the sim waits for it).
+#[allow(clippy::too_many_arguments)]
 fn servo_side(
     rtde_port: u16,
     script_port: u16,
@@ -60,7 +67,19 @@ fn servo_side(
         }
     };
     let _ = ready.send(Ok(()));
-    let mut exec: Option<Execution> = None;
+    let mut core = ServoCore::new(
+        model,
+        CoreConfig {
+            dt_s: 0.002,
+            max_observation_age_ns: u64::MAX,
+            // The cell beats for its source every cycle: lock-step, never silent.
+            heartbeat_timeout_ns: 10_000_000_000,
+            stop_decel_rad_s2: hitch_servo::STOP_DECEL_RAD_S2,
+        },
+    );
+    let mut seq = 0u64;
+    // The seq whose outcome the episode waits for.
+    let mut waiting: Option<u64> = None;
     let mut ending = false;
     while !stop.load(Ordering::Relaxed) {
         match link.wait_state(Duration::from_millis(200)) {
@@ -68,49 +87,56 @@ fn servo_side(
             Err(LinkError::Rtde(hitch_rtde::client::ClientError::Timeout(_))) => continue,
             Err(_) => return,
         }
+        let now = rt_config::clock::monotonic_ns();
+        core.heartbeat(CELL_SOURCE, 1, now);
+        if !link.state.program_running {
+            core.link_lost();
+        }
         // A command sent before this cycle ran is in the channel now (lock-step).
-        if exec.is_none() && !ending {
+        if waiting.is_none() && !ending {
             match cmds.try_recv() {
                 Ok(ToServo::Execute { pick_m, grasp_yaw_rad, theta_rad, place_m }) => {
-                    match Execution::new(&model, &link.state, pick_m, grasp_yaw_rad, theta_rad, place_m, &motion) {
-                        Ok(e) => exec = Some(e),
-                        Err(e) => {
-                            let _ = done.send(Err(e.to_string()));
-                        }
+                    seq += 1;
+                    // SAFETY: all-zero is a valid ActionV2 (plain numbers and text).
+                    let mut a: shared_types::ActionV2 = unsafe { core::mem::zeroed() };
+                    a.header.seq = seq;
+                    a.header.source = CELL_SOURCE as u32;
+                    a.header.incarnation = 1;
+                    a.header.t_capture_ns = now.max(1);
+                    a.status = shared_types::ActionStatus::Valid as u32;
+                    a.kind = shared_types::ActionKind::PickPlace as u32;
+                    a.pick_position_base_m = pick_m.map(|v| v as f32);
+                    a.grasp_yaw_rad = grasp_yaw_rad as f32;
+                    a.rotation_theta_rad = theta_rad as f32;
+                    a.place_position_base_m = place_m.map(|v| v as f32);
+                    let state = (link.state.program_running).then_some(&link.state);
+                    if let Offer::Plan(PlanRequest::Action { state, .. }) = core.offer(&a, state, now) {
+                        // The checks on the message; the plan from the episode's own f64 numbers
+                        // (the message carries f32, as on the bus).
+                        let req = PlanRequest::Action { state, pick_m, grasp_yaw_rad, theta_rad, place_m };
+                        core.planned(req.plan(&model, &motion), &link.state, now);
                     }
+                    waiting = Some(seq);
                 }
                 Ok(ToServo::Quit) => ending = true,
                 Err(_) => {}
             }
         }
-        let gripper = link.state.gripper_closed();
-        let cmd = if link.state.protective_stop() || !link.state.program_running {
-            if let Some(e) = exec.take() {
-                let why = if link.state.protective_stop() { "protective stop" } else { "control program stopped" };
-                let _ = done.send(Err(format!("{why} in phase {:?}", e.phase)));
+        let cmd = if link.state.program_running { core.step(&link.state, true, now).cmd } else { Command::hold(link.state.gripper_closed()) };
+        if let Some(w) = waiting {
+            let last = core.last();
+            let verdict = match (last.seq == w, last.outcome) {
+                (true, ExecOutcome::Done) => Some(Ok(())),
+                (true, o @ (ExecOutcome::Failed | ExecOutcome::Rejected)) => Some(Err(format!("{o:?}: {:?} in phase {:?}", last.reason, core.phase()))),
+                (false, _) if last.seq < w => Some(Err(format!("action {w} was never handled"))),
+                _ => None,
+            };
+            if let Some(v) = verdict {
+                waiting = None;
+                // Before the answer: the sim reads `done` once this cycle is answered.
+                let _ = done.send(v);
             }
-            Command::hold(gripper)
-        } else if let Some(e) = exec.as_mut() {
-            match e.step(&model, 0.002) {
-                Ok(Some(c)) => c,
-                Ok(None) => {
-                    if link.state.still() {
-                        exec = None;
-                        // Before the answer: the sim reads `done` once this cycle is answered.
-                        let _ = done.send(Ok(()));
-                    }
-                    Command::hold(false)
-                }
-                Err(err) => {
-                    let g = e.gripper_closed;
-                    exec = None;
-                    let _ = done.send(Err(err.to_string()));
-                    Command::stop(g, 4.0)
-                }
-            }
-        } else {
-            Command::hold(gripper)
-        };
+        }
         if ending {
             let _ = link.quit();
             return;

@@ -178,6 +178,8 @@ pub struct UpOutcome {
     pub run_dir: PathBuf,
     /// True when every child stopped cleanly at shutdown and none gave up.
     pub clean: bool,
+    /// A process exhausted its restart policy (the set was stopped for it).
+    pub gave_up: bool,
     pub shutdown_took: Duration,
 }
 
@@ -216,6 +218,23 @@ pub(crate) fn new_run_dir(base: &Path) -> anyhow::Result<PathBuf> {
     Ok(dir)
 }
 
+/// `<run_dir>/launcher_events.jsonl`: one line per supervision event (`spawn`, `exit`, `hung`,
+/// `gave_up`, `stop`), stamped with CLOCK_MONOTONIC ns so a tool on the same machine can line
+/// the launcher's actions up with its own (hitch faults measures restarts with it).
+pub const EVENTS_FILE: &str = "launcher_events.jsonl";
+
+/// `hitch up`'s exit status when a process exhausted its restart policy (1: another unclean
+/// stop; 3: the episode's tie did not form).
+pub const GAVE_UP_EXIT: u8 = 4;
+
+fn event(run_dir: &Path, name: &str, what: &str, pid: u32, detail: &str) {
+    use std::io::Write as _;
+    let line = serde_json::json!({ "t_ns": rt_config::clock::monotonic_ns(), "process": name, "event": what, "pid": pid, "detail": detail });
+    if let Ok(mut f) = OpenOptions::new().create(true).append(true).open(run_dir.join(EVENTS_FILE)) {
+        let _ = writeln!(f, "{line}");
+    }
+}
+
 fn spawn(
     s: &mut Supervised,
     opts: &UpOptions,
@@ -252,6 +271,7 @@ fn spawn(
     s.child = Some(child);
     s.state = ChildState::Running;
     s.restart_at = None;
+    event(run_dir, s.name, "spawn", s.pid, "");
     Ok(())
 }
 
@@ -431,6 +451,7 @@ pub fn up(opts: &UpOptions) -> anyhow::Result<UpOutcome> {
                         health_timeout
                     );
                     let _ = child.kill();
+                    event(&run_dir, s.name, "hung", s.pid, &format!("no heartbeat for {} ms", now.duration_since(h.seen).as_millis()));
                     let _ = child.wait();
                     s.hangs += 1;
                 }
@@ -438,6 +459,7 @@ pub fn up(opts: &UpOptions) -> anyhow::Result<UpOutcome> {
             if let Some(child) = s.child.as_mut() {
                 if let Some(exit) = child.try_wait()? {
                     let how = describe_exit(exit);
+                    event(&run_dir, s.name, "exit", s.pid, &how);
                     if exit.success() && opts.until_exit.as_deref() == Some(s.name) {
                         eprintln!("hitch up: {} (pid {}) finished; stopping the set", s.name, s.pid);
                         finished = true;
@@ -454,6 +476,9 @@ pub fn up(opts: &UpOptions) -> anyhow::Result<UpOutcome> {
                         eprintln!("hitch up: {} (pid {}) ended with {how}; restart in {delay:?}", s.name, s.pid);
                     } else {
                         s.state = if exit.success() { ChildState::Exited } else { ChildState::GaveUp };
+                        if s.state == ChildState::GaveUp {
+                            event(&run_dir, s.name, "gave_up", s.pid, &format!("{} restarts, {in_window} within {window:?}", s.restarts));
+                        }
                         gave_up |= s.state == ChildState::GaveUp;
                         eprintln!(
                             "hitch up: {} (pid {}) ended with {how}; not restarted ({} restarts so far, {in_window} within {window:?}, policy {:?})",
@@ -495,6 +520,7 @@ pub fn up(opts: &UpOptions) -> anyhow::Result<UpOutcome> {
 
     // Shutdown: servo first (reverse start order), then wait for all, SIGKILL after the grace.
     let t_stop = Instant::now();
+    event(&run_dir, "launcher", "stop", std::process::id(), "");
     own_heartbeat.set(HealthState::Stopping, "stopping the process set");
     let _ = own_heartbeat.send_now();
     for s in set.iter().rev() {
@@ -556,5 +582,6 @@ pub fn up(opts: &UpOptions) -> anyhow::Result<UpOutcome> {
     if !leftover.is_empty() {
         eprintln!("hitch up: warning: bus resources left after shutdown: {leftover:?}");
     }
-    Ok(UpOutcome { run_dir, clean, shutdown_took })
+    let gave_up = set.iter().any(|s| s.state == ChildState::GaveUp);
+    Ok(UpOutcome { run_dir, clean, gave_up, shutdown_took })
 }

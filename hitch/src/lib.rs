@@ -1,5 +1,6 @@
 //! The `hitch` command: the entry point to the process set and its tools.
 
+pub mod faults;
 pub mod launcher;
 pub mod policy_cli;
 pub mod units;

@@ -64,6 +64,27 @@ enum Cmd {
         #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
         args: Vec<String>,
     },
+    /// Fault injection into the live process set (docs/faults.md): for each fault, RUNS fresh
+    /// sets, the fault at a random moment of an action, judged from outside (an RTDE client,
+    /// the bus, the launcher's events, /dev/shm); DIR/report.md and DIR/report.json. Exit 1
+    /// when any run failed.
+    Faults {
+        #[arg(long, default_value_t = 20)]
+        runs: usize,
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value = "configs/sim.toml")]
+        config: PathBuf,
+        /// Comma-separated fault names (default: all): kill-/hang- capture, perception,
+        /// source, servo, launcher; rtde-cut, corrupt-model, bad-config, restart-limit.
+        #[arg(long, value_delimiter = ',')]
+        only: Vec<String>,
+        /// The first run's cell seed (run i: seed + i) and the random moments' seed.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        #[arg(long, value_enum)]
+        action_source: Option<SourceArg>,
+    },
     /// The visual log of a run directory: a Rerun `.rrd` (scripts/rerun_log.py on the pinned
     /// rerun-sdk) with every decision's RGB, depth, cloud, keypoints, action and latency on one
     /// timeline, and the run's latency summary.
@@ -339,6 +360,9 @@ fn main() -> ExitCode {
     }
 }
 
+/// `hitch up`'s exit status when a process exhausted its restart policy.
+const GAVE_UP_EXIT: u8 = hitch::launcher::GAVE_UP_EXIT;
+
 fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     match cli.command {
         Cmd::Up { config, check_config, duration_s, run_dir, quiet, until_exit, action_source, sets } => {
@@ -394,10 +418,33 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             let read = |f: &str| std::fs::read_to_string(outcome.run_dir.join(f)).ok().and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok());
             let tied = read("verdict.json").or_else(|| read("outcome.json")).map(|v| v["formed"] == serde_json::Value::Bool(true));
             Ok(match (outcome.clean, tied) {
+                // A process given up on (its restart policy exhausted): the set stopped for it.
+                (false, _) if outcome.gave_up => ExitCode::from(GAVE_UP_EXIT),
                 (false, _) => ExitCode::from(1),
                 (true, Some(false)) => ExitCode::from(3),
                 _ => ExitCode::SUCCESS,
             })
+        }
+        Cmd::Faults { runs, out, config, only, seed, action_source } => {
+            let only = only.iter().map(|s| hitch::faults::Fault::parse(s)).collect::<anyhow::Result<Vec<_>>>()?;
+            anyhow::ensure!(runs >= 1, "--runs must be at least 1");
+            let bin_dir = std::env::current_exe()?.parent().context("locating the hitch binary's directory")?.to_path_buf();
+            let opts = hitch::faults::FaultsOptions {
+                config,
+                out: out.clone(),
+                runs,
+                only,
+                seed,
+                bin_dir,
+                action_source: action_source.map(|s| match s {
+                    SourceArg::Model => "model".into(),
+                    SourceArg::Expert => "expert".into(),
+                }),
+            };
+            let results = hitch::faults::run(&opts)?;
+            let failed = results.iter().filter(|r| !r.ok).count();
+            println!("hitch faults: {} runs, {failed} failed; {}", results.len(), out.join("report.md").display());
+            Ok(if failed == 0 { ExitCode::SUCCESS } else { ExitCode::from(1) })
         }
         Cmd::Bench { args } => {
             use std::os::unix::process::CommandExt as _;

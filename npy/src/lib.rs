@@ -166,10 +166,10 @@ pub fn parse<T: Element>(bytes: &[u8], path: &Path) -> Result<Array<T>, NpyError
         .filter(|s| !s.is_empty())
         .map(|s| s.parse::<usize>().map_err(|_| fmt("bad shape")))
         .collect::<Result<_, _>>()?;
-    let n: usize = shape.iter().product();
+    let need = shape.iter().try_fold(T::SIZE, |acc, &d| acc.checked_mul(d)).ok_or_else(|| fmt("shape too large"))?;
     let body = &bytes[hstart + hlen..];
-    if body.len() != n * T::SIZE {
-        return Err(fmt(&format!("data is {} bytes, shape needs {}", body.len(), n * T::SIZE)));
+    if body.len() != need {
+        return Err(fmt(&format!("data is {} bytes, shape needs {need}", body.len())));
     }
     let data = body.chunks_exact(T::SIZE).map(T::from_le).collect();
     Ok(Array { shape, data })

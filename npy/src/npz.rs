@@ -102,13 +102,24 @@ impl NpzWriter {
 /// The members of an `.npz`: (name without `.npy`, raw `.npy` bytes).
 pub fn read_members(path: &Path) -> Result<Vec<(String, Vec<u8>)>, NpyError> {
     let bytes = std::fs::read(path).map_err(|source| NpyError::Io { path: path.to_path_buf(), source })?;
+    parse_members(&bytes, path)
+}
+
+/// Deflate expands at most about 1032:1; a member claiming more than that of its compressed
+/// size is not believed (no allocation is sized by an untrusted length alone).
+const MAX_DEFLATE_RATIO: usize = 1032;
+
+/// The members of `.npz` bytes; `path` is only used in messages. A member never decompresses
+/// beyond the size its directory entry states.
+pub fn parse_members(bytes: &[u8], path: &Path) -> Result<Vec<(String, Vec<u8>)>, NpyError> {
     let u16_at = |o: usize| bytes.get(o..o + 2).map(|b| u16::from_le_bytes([b[0], b[1]]) as usize);
     let u32_at = |o: usize| bytes.get(o..o + 4).map(|b| u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as usize);
     let bad = |d: &str| fmt_err(path, d);
     let eocd = (0..bytes.len().saturating_sub(21)).rev().find(|&o| u32_at(o) == Some(0x0605_4b50)).ok_or_else(|| bad("no end of central directory"))?;
     let n = u16_at(eocd + 10).ok_or_else(|| bad("truncated"))?;
     let mut o = u32_at(eocd + 16).ok_or_else(|| bad("truncated"))?;
-    let mut out = Vec::with_capacity(n);
+    // Each central directory entry is at least 46 bytes: a count beyond that is a lie.
+    let mut out = Vec::with_capacity(n.min(bytes.len() / 46));
     for _ in 0..n {
         if u32_at(o) != Some(0x0201_4b50) {
             return Err(bad("bad central directory entry"));
@@ -128,10 +139,17 @@ pub fn read_members(path: &Path) -> Result<Vec<(String, Vec<u8>)>, NpyError> {
         let start = local + 30 + lname + lextra;
         let data = bytes.get(start..start + comp_len).ok_or_else(|| bad("member runs past the end"))?;
         let raw = match method {
-            0 => data.to_vec(),
+            0 if comp_len == raw_len => data.to_vec(),
+            0 => return Err(bad("stored member whose sizes differ")),
             8 => {
+                if raw_len > comp_len.saturating_mul(MAX_DEFLATE_RATIO) + 1024 {
+                    return Err(bad("member claims more than deflate can expand to"));
+                }
                 let mut v = Vec::with_capacity(raw_len);
-                flate2::read::DeflateDecoder::new(data).read_to_end(&mut v).map_err(|source| NpyError::Io { path: path.to_path_buf(), source })?;
+                flate2::read::DeflateDecoder::new(data).take(raw_len as u64 + 1).read_to_end(&mut v).map_err(|source| NpyError::Io { path: path.to_path_buf(), source })?;
+                if v.len() != raw_len {
+                    return Err(bad("member's size differs from its directory entry"));
+                }
                 v
             }
             m => return Err(bad(&format!("compression method {m}"))),

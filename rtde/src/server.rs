@@ -119,6 +119,29 @@ struct Shared {
 }
 
 impl Shared {
+    fn new(cfg: ServerConfig) -> Shared {
+        let reg = Registry::get();
+        Shared {
+            cfg,
+            state: Mutex::new(State {
+                table: Table::new(),
+                claims: vec![0; reg.len()],
+                last_write_cycle: vec![0; reg.len()],
+                cycle: 0,
+                scripts: VecDeque::new(),
+                dashboard: VecDeque::new(),
+                program: None,
+                stats: ServerStats::default(),
+                inputs_applied: 0,
+            }),
+            cycle_cv: Condvar::new(),
+            input_cv: Condvar::new(),
+            stop: AtomicBool::new(false),
+            next_conn: AtomicU64::new(1),
+            open: AtomicUsize::new(0),
+        }
+    }
+
     fn lock(&self) -> MutexGuard<'_, State> {
         // A panicking connection thread must not take the controller down with it.
         self.state.lock().unwrap_or_else(|p| p.into_inner())
@@ -174,26 +197,7 @@ impl Server {
         let dash = bind("dashboard", cfg.dashboard_port)?;
         let script = bind("script", cfg.script_port)?;
         let addrs = [local(&rtde), local(&dash), local(&script)];
-        let reg = Registry::get();
-        let shared = Arc::new(Shared {
-            cfg,
-            state: Mutex::new(State {
-                table: Table::new(),
-                claims: vec![0; reg.len()],
-                last_write_cycle: vec![0; reg.len()],
-                cycle: 0,
-                scripts: VecDeque::new(),
-                dashboard: VecDeque::new(),
-                program: None,
-                stats: ServerStats::default(),
-                inputs_applied: 0,
-            }),
-            cycle_cv: Condvar::new(),
-            input_cv: Condvar::new(),
-            stop: AtomicBool::new(false),
-            next_conn: AtomicU64::new(1),
-            open: AtomicUsize::new(0),
-        });
+        let shared = Arc::new(Shared::new(cfg));
         let mut threads = Vec::new();
         for (name, listener, kind) in
             [("rtde-accept", rtde, Kind::Rtde), ("dash-accept", dash, Kind::Dashboard), ("script-accept", script, Kind::Script)]
@@ -365,6 +369,167 @@ struct Streamer {
     handle: JoinHandle<()>,
 }
 
+/// What the connection loop does after a package was handled.
+enum Next {
+    /// Send the reply (if any) and go on.
+    Reply,
+    /// The package cannot be answered in the protocol: drop the link, as a controller does.
+    Close,
+    /// Send the reply (start accepted), then start streaming this recipe.
+    Start(Arc<OutputRecipe>),
+    /// Stop streaming, then send the reply.
+    Pause,
+}
+
+/// One RTDE connection's protocol state, apart from its socket and threads: the connection loop
+/// feeds it decoded packages and sends what it answers (and the fuzzer drives it directly).
+struct Session {
+    id: u64,
+    peer: SocketAddr,
+    output: Option<Arc<OutputRecipe>>,
+    /// Input recipes, id − 1.
+    inputs: Vec<Vec<Slot>>,
+    protocol_ok: bool,
+    streaming: bool,
+}
+
+impl Session {
+    fn new(id: u64, peer: SocketAddr) -> Session {
+        Session { id, peer, output: None, inputs: Vec::new(), protocol_ok: false, streaming: false }
+    }
+
+    /// Handles one framed package (`ty`, `payload`); the reply goes into `out`.
+    fn handle(&mut self, sh: &Shared, ty: u8, payload: &[u8], out: &mut Vec<u8>) -> Next {
+        let peer = self.peer;
+        let reg = Registry::get();
+        let pkg = match ClientPackage::decode(ty, payload) {
+            Ok(p) => p,
+            Err(e) => {
+                eprintln!("[rtde-server] {peer}: ignoring malformed package: {e}");
+                sh.lock().stats.malformed_packages += 1;
+                return Next::Reply;
+            }
+        };
+        out.clear();
+        match pkg {
+            ClientPackage::RequestProtocolVersion(v) => {
+                self.protocol_ok = v == codec::PROTOCOL_VERSION;
+                if !self.protocol_ok {
+                    eprintln!("[rtde-server] {peer}: protocol version {v} declined (only 2)");
+                }
+                ControllerPackage::ProtocolVersionAccepted(self.protocol_ok).encode(out);
+            }
+            ClientPackage::GetUrcontrolVersion => {
+                let [major, minor, bugfix, build] = sh.cfg.controller_version;
+                ControllerPackage::UrcontrolVersion { major, minor, bugfix, build }.encode(out);
+            }
+            ClientPackage::SetupOutputs { frequency_hz, names } => {
+                let entries: Vec<SetupEntry> = names
+                    .iter()
+                    .map(|n| match reg.lookup(n) {
+                        Some(s) if reg.spec(s).access.readable() => SetupEntry::Type(reg.spec(s).ty),
+                        _ => SetupEntry::NotFound,
+                    })
+                    .collect();
+                if !setup_reply_fits(&entries) {
+                    eprintln!("[rtde-server] {peer}: output setup of {} names: reply cannot be framed; closing this connection", names.len());
+                    sh.lock().stats.malformed_packages += 1;
+                    return Next::Close;
+                }
+                let freq_ok = frequency_hz.is_finite() && frequency_hz > 0.0 && frequency_hz <= sh.cfg.cycle_hz;
+                // Header and recipe id, then the fields: it must fit the u16 size field.
+                let data_len = codec::HEADER_LEN + 1 + entries.iter().map(|e| if let SetupEntry::Type(t) = e { t.size() } else { 0 }).sum::<usize>();
+                let ok = self.protocol_ok && !self.streaming && freq_ok && !names.is_empty() && data_len <= codec::MAX_PACKAGE_LEN && entries.iter().all(|e| matches!(e, SetupEntry::Type(_)));
+                if ok {
+                    let slots = names.iter().filter_map(|n| reg.lookup(n)).collect();
+                    let every = (sh.cfg.cycle_hz / frequency_hz).round().max(1.0) as u64;
+                    self.output = Some(Arc::new(OutputRecipe { slots, every_n_cycles: every }));
+                } else {
+                    let missing: Vec<&str> = names.iter().zip(&entries).filter(|(_, e)| **e == SetupEntry::NotFound).map(|(n, _)| *n).collect();
+                    eprintln!(
+                        "[rtde-server] {peer}: output setup refused (frequency {frequency_hz} Hz, not found: {missing:?}, streaming: {}, data package {data_len} bytes)",
+                        self.streaming
+                    );
+                    sh.lock().stats.refused_setups += 1;
+                }
+                ControllerPackage::OutputsSetup { recipe_id: u8::from(ok), entries }.encode(out);
+            }
+            ClientPackage::SetupInputs { names } => {
+                let mut st = sh.lock();
+                let entries: Vec<SetupEntry> = names
+                    .iter()
+                    .map(|n| match reg.lookup(n) {
+                        Some(s) if reg.spec(s).access.writable() => {
+                            let owner = st.claims[s.0 as usize];
+                            if owner != 0 && owner != self.id {
+                                SetupEntry::InUse
+                            } else {
+                                SetupEntry::Type(reg.spec(s).ty)
+                            }
+                        }
+                        _ => SetupEntry::NotFound,
+                    })
+                    .collect();
+                if !setup_reply_fits(&entries) {
+                    drop(st);
+                    eprintln!("[rtde-server] {peer}: input setup of {} names: reply cannot be framed; closing this connection", names.len());
+                    sh.lock().stats.malformed_packages += 1;
+                    return Next::Close;
+                }
+                let ok = self.protocol_ok && !names.is_empty() && self.inputs.len() < 255 && entries.iter().all(|e| matches!(e, SetupEntry::Type(_)));
+                let recipe_id = if ok {
+                    let slots: Vec<Slot> = names.iter().filter_map(|n| reg.lookup(n)).collect();
+                    for s in &slots {
+                        st.claims[s.0 as usize] = self.id;
+                    }
+                    self.inputs.push(slots);
+                    self.inputs.len() as u8
+                } else {
+                    st.stats.refused_setups += 1;
+                    let bad: Vec<String> = names.iter().zip(&entries).filter(|(_, e)| !matches!(e, SetupEntry::Type(_))).map(|(n, e)| format!("{n}: {}", e.as_str())).collect();
+                    eprintln!("[rtde-server] {peer}: input setup refused: {bad:?}");
+                    0
+                };
+                drop(st);
+                ControllerPackage::InputsSetup { recipe_id, entries }.encode(out);
+            }
+            ClientPackage::Start => {
+                let ok = self.protocol_ok && self.output.is_some();
+                // Reply first: the client must see the acceptance before the first U.
+                ControllerPackage::StartAccepted(ok).encode(out);
+                if ok && !self.streaming {
+                    if let Some(recipe) = self.output.clone() {
+                        self.streaming = true;
+                        return Next::Start(recipe);
+                    }
+                }
+            }
+            ClientPackage::Pause => {
+                ControllerPackage::PauseAccepted(true).encode(out);
+                self.streaming = false;
+                return Next::Pause;
+            }
+            ClientPackage::Data { recipe_id, payload } => {
+                apply_inputs(sh, &self.inputs, recipe_id, payload, peer);
+            }
+            ClientPackage::Text { message, source, level } => {
+                eprintln!("[rtde-server] {peer}: text from client ({source}, level {level}): {message}");
+            }
+        }
+        Next::Reply
+    }
+
+    /// The connection is gone: its input claims are free again.
+    fn release(&self, sh: &Shared) {
+        let mut st = sh.lock();
+        for c in st.claims.iter_mut() {
+            if *c == self.id {
+                *c = 0;
+            }
+        }
+    }
+}
+
 fn rtde_connection(sh: &Arc<Shared>, stream: TcpStream, id: u64, peer: SocketAddr) {
     let mut reader = stream;
     let _ = reader.set_read_timeout(Some(Duration::from_millis(100)));
@@ -376,14 +541,18 @@ fn rtde_connection(sh: &Arc<Shared>, stream: TcpStream, id: u64, peer: SocketAdd
             return;
         }
     };
-    let reg = Registry::get();
     let mut framer = Framer::new();
     let mut buf = [0u8; 4096];
     let mut out = Vec::with_capacity(1024);
-    let mut output: Option<Arc<OutputRecipe>> = None;
-    let mut inputs: Vec<Vec<Slot>> = Vec::new(); // recipe id - 1
+    let mut session = Session::new(id, peer);
     let mut streamer: Option<Streamer> = None;
-    let mut protocol_ok = false;
+    let stop_streamer = |streamer: &mut Option<Streamer>| {
+        if let Some(s) = streamer.take() {
+            s.running.store(false, Ordering::SeqCst);
+            sh.cycle_cv.notify_all();
+            let _ = s.handle.join();
+        }
+    };
 
     'conn: while !sh.stop.load(Ordering::SeqCst) && !writer.dead.load(Ordering::SeqCst) {
         let n = match reader.read(&mut buf) {
@@ -405,164 +574,64 @@ fn rtde_connection(sh: &Arc<Shared>, stream: TcpStream, id: u64, peer: SocketAdd
                     break 'conn;
                 }
             };
-            let pkg = match ClientPackage::decode(ty, payload) {
-                Ok(p) => p,
-                Err(e) => {
-                    eprintln!("[rtde-server] {peer}: ignoring malformed package: {e}");
-                    sh.lock().stats.malformed_packages += 1;
-                    continue;
-                }
-            };
             out.clear();
-            match pkg {
-                ClientPackage::RequestProtocolVersion(v) => {
-                    protocol_ok = v == codec::PROTOCOL_VERSION;
-                    if !protocol_ok {
-                        eprintln!("[rtde-server] {peer}: protocol version {v} declined (only 2)");
-                    }
-                    ControllerPackage::ProtocolVersionAccepted(protocol_ok).encode(&mut out);
-                }
-                ClientPackage::GetUrcontrolVersion => {
-                    let [major, minor, bugfix, build] = sh.cfg.controller_version;
-                    ControllerPackage::UrcontrolVersion { major, minor, bugfix, build }.encode(&mut out);
-                }
-                ClientPackage::SetupOutputs { frequency_hz, names } => {
-                    let entries: Vec<SetupEntry> = names
-                        .iter()
-                        .map(|n| match reg.lookup(n) {
-                            Some(s) if reg.spec(s).access.readable() => SetupEntry::Type(reg.spec(s).ty),
-                            _ => SetupEntry::NotFound,
-                        })
-                        .collect();
-                    if !setup_reply_fits(&entries) {
-                        eprintln!("[rtde-server] {peer}: output setup of {} names: reply cannot be framed; closing this connection", names.len());
-                        sh.lock().stats.malformed_packages += 1;
+            match session.handle(sh, ty, payload, &mut out) {
+                Next::Reply => {}
+                Next::Close => break 'conn,
+                Next::Start(recipe) => {
+                    if !writer.send(&out) {
                         break 'conn;
                     }
-                    let freq_ok = frequency_hz.is_finite() && frequency_hz > 0.0 && frequency_hz <= sh.cfg.cycle_hz;
-                    // Header and recipe id, then the fields: it must fit the u16 size field.
-                    let data_len = codec::HEADER_LEN
-                        + 1
-                        + entries.iter().map(|e| if let SetupEntry::Type(t) = e { t.size() } else { 0 }).sum::<usize>();
-                    let ok = protocol_ok && streamer.is_none() && freq_ok && !names.is_empty()
-                        && data_len <= codec::MAX_PACKAGE_LEN
-                        && entries.iter().all(|e| matches!(e, SetupEntry::Type(_)));
-                    if ok {
-                        let slots = names.iter().filter_map(|n| reg.lookup(n)).collect();
-                        let every = (sh.cfg.cycle_hz / frequency_hz).round().max(1.0) as u64;
-                        output = Some(Arc::new(OutputRecipe { slots, every_n_cycles: every }));
-                    } else {
-                        let missing: Vec<&str> = names
-                            .iter()
-                            .zip(&entries)
-                            .filter(|(_, e)| **e == SetupEntry::NotFound)
-                            .map(|(n, _)| *n)
-                            .collect();
-                        eprintln!(
-                            "[rtde-server] {peer}: output setup refused (frequency {frequency_hz} Hz, not found: {missing:?}, streaming: {}, data package {data_len} bytes)",
-                            streamer.is_some()
-                        );
-                        sh.lock().stats.refused_setups += 1;
-                    }
-                    ControllerPackage::OutputsSetup { recipe_id: u8::from(ok), entries }.encode(&mut out);
-                }
-                ClientPackage::SetupInputs { names } => {
-                    let mut st = sh.lock();
-                    let entries: Vec<SetupEntry> = names
-                        .iter()
-                        .map(|n| match reg.lookup(n) {
-                            Some(s) if reg.spec(s).access.writable() => {
-                                let owner = st.claims[s.0 as usize];
-                                if owner != 0 && owner != id {
-                                    SetupEntry::InUse
-                                } else {
-                                    SetupEntry::Type(reg.spec(s).ty)
-                                }
-                            }
-                            _ => SetupEntry::NotFound,
-                        })
-                        .collect();
-                    if !setup_reply_fits(&entries) {
-                        drop(st);
-                        eprintln!("[rtde-server] {peer}: input setup of {} names: reply cannot be framed; closing this connection", names.len());
-                        sh.lock().stats.malformed_packages += 1;
-                        break 'conn;
-                    }
-                    let ok = protocol_ok && !names.is_empty() && inputs.len() < 255
-                        && entries.iter().all(|e| matches!(e, SetupEntry::Type(_)));
-                    let recipe_id = if ok {
-                        let slots: Vec<Slot> = names.iter().filter_map(|n| reg.lookup(n)).collect();
-                        for s in &slots {
-                            st.claims[s.0 as usize] = id;
+                    out.clear();
+                    match spawn_streamer(sh.clone(), writer.clone(), recipe, id) {
+                        Ok(s) => streamer = Some(s),
+                        Err(e) => {
+                            session.streaming = false;
+                            eprintln!("[rtde-server] {peer}: {e}");
                         }
-                        inputs.push(slots);
-                        inputs.len() as u8
-                    } else {
-                        st.stats.refused_setups += 1;
-                        let bad: Vec<String> = names
-                            .iter()
-                            .zip(&entries)
-                            .filter(|(_, e)| !matches!(e, SetupEntry::Type(_)))
-                            .map(|(n, e)| format!("{n}: {}", e.as_str()))
-                            .collect();
-                        eprintln!("[rtde-server] {peer}: input setup refused: {bad:?}");
-                        0
-                    };
-                    drop(st);
-                    ControllerPackage::InputsSetup { recipe_id, entries }.encode(&mut out);
-                }
-                ClientPackage::Start => {
-                    let ok = protocol_ok && output.is_some();
-                    if ok && streamer.is_none() {
-                        // Reply first: the client must see the acceptance before the first U.
-                        ControllerPackage::StartAccepted(true).encode(&mut out);
-                        if !writer.send(&out) {
-                            break 'conn;
-                        }
-                        out.clear();
-                        if let Some(recipe) = output.clone() {
-                            match spawn_streamer(sh.clone(), writer.clone(), recipe, id) {
-                                Ok(s) => streamer = Some(s),
-                                Err(e) => eprintln!("[rtde-server] {peer}: {e}"),
-                            }
-                        }
-                    } else {
-                        ControllerPackage::StartAccepted(ok).encode(&mut out);
                     }
                 }
-                ClientPackage::Pause => {
-                    if let Some(s) = streamer.take() {
-                        s.running.store(false, Ordering::SeqCst);
-                        sh.cycle_cv.notify_all();
-                        let _ = s.handle.join();
-                    }
-                    ControllerPackage::PauseAccepted(true).encode(&mut out);
-                }
-                ClientPackage::Data { recipe_id, payload } => {
-                    apply_inputs(sh, &inputs, recipe_id, payload, peer);
-                }
-                ClientPackage::Text { message, source, level } => {
-                    eprintln!("[rtde-server] {peer}: text from client ({source}, level {level}): {message}");
-                }
+                Next::Pause => stop_streamer(&mut streamer),
             }
             if !out.is_empty() && !writer.send(&out) {
                 break 'conn;
             }
         }
     }
-    if let Some(s) = streamer.take() {
-        s.running.store(false, Ordering::SeqCst);
-        sh.cycle_cv.notify_all();
-        let _ = s.handle.join();
-    }
-    let mut st = sh.lock();
-    for c in st.claims.iter_mut() {
-        if *c == id {
-            *c = 0;
+    stop_streamer(&mut streamer);
+    session.release(sh);
+    let _ = reader.shutdown(Shutdown::Both);
+}
+
+/// Feeds `bytes` to one RTDE session as a client's stream (framing, decoding, handling) on a
+/// controller that has no sockets or threads: what fuzzing drives. Returns the replies' total
+/// size. Never panics on any input.
+#[doc(hidden)]
+pub fn fuzz_session(bytes: &[u8]) -> usize {
+    let sh = Shared::new(ServerConfig::default());
+    let mut session = Session::new(1, SocketAddr::from(([127, 0, 0, 1], 1)));
+    let mut framer = Framer::new();
+    let mut out = Vec::new();
+    let mut replied = 0;
+    // In chunks, as a socket delivers them.
+    for chunk in bytes.chunks(97) {
+        framer.push(chunk);
+        loop {
+            match framer.next_package() {
+                Ok(Some((ty, payload))) => {
+                    out.clear();
+                    match session.handle(&sh, ty, payload, &mut out) {
+                        Next::Close => return replied,
+                        _ => replied += out.len(),
+                    }
+                }
+                Ok(None) => break,
+                Err(_) => return replied,
+            }
         }
     }
-    drop(st);
-    let _ = reader.shutdown(Shutdown::Both);
+    session.release(&sh);
+    replied
 }
 
 /// Whether a setup reply listing `entries` fits one package (the size field is a u16). Tens of

@@ -14,6 +14,7 @@ use rt_config::{Config, RtConfig};
 use shared_types::{services, HealthState, HeartbeatV3, ProcessId, Text64};
 use std::path::PathBuf;
 
+pub mod recovery;
 pub mod sd_notify;
 use std::process::ExitCode;
 

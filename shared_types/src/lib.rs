@@ -24,7 +24,7 @@ mod text;
 pub use text::Text64;
 
 /// Schema version carried in every header; bump together with the `V<n>` type names.
-pub const SCHEMA_VERSION: u32 = 3;
+pub const SCHEMA_VERSION: u32 = 4;
 
 /// Image geometry of every RGB-D frame on the bus (the paper's 640×480).
 pub const IMAGE_WIDTH_PX: usize = 640;
@@ -449,7 +449,9 @@ pub struct ActionV2 {
     /// 1 when the done classifier fired (no motion requested).
     pub done: u32,
     pub pick_index: u32,
-    pub _reserved: u32,
+    /// [`ActionKind`] code: a pick–rotate–place (0, the zeroed default) or a return to the
+    /// observation pose after a stop that left the arm off it.
+    pub kind: u32,
     pub pick_position_base_m: [f32; 3],
     pub grasp_yaw_rad: f32,
     /// Rotation applied during transport, θ ∈ [−π/2, π/2].
@@ -466,6 +468,52 @@ impl_message!(ActionV2, "robohitch.ActionV2", buffer = 8, publishers = 2);
 impl ActionV2 {
     pub fn status_code(&self) -> ActionStatus {
         ActionStatus::from_u32(self.status)
+    }
+    pub fn kind_code(&self) -> Option<ActionKind> {
+        ActionKind::from_u32(self.kind)
+    }
+
+    /// Makes this (a publisher's sample, whatever it held) a request to recover
+    /// ([`ActionKind::Recover`]) at `t_ns`: no observation behind it, no target.
+    pub fn set_recover(&mut self, t_ns: u64) {
+        self.header.t_capture_ns = t_ns;
+        self.frame_seq = 0;
+        self.keypoints_seq = 0;
+        self.status = ActionStatus::Valid as u32;
+        self.done = 0;
+        self.pick_index = u32::MAX;
+        self.kind = ActionKind::Recover as u32;
+        self.pick_position_base_m = [0.0; 3];
+        self.grasp_yaw_rad = 0.0;
+        self.rotation_theta_rad = 0.0;
+        self.place_pixel_uv = [0.0; 2];
+        self.place_position_base_m = [0.0; 3];
+        self.done_probability = 0.0;
+        self.pick_confidence = 0.0;
+        self.place_confidence = 0.0;
+        self.detail.set("recover");
+    }
+}
+
+/// What an action asks of the servo. Travels as `u32` in [`ActionV2::kind`].
+#[repr(u32)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ActionKind {
+    /// Pick at the keypoint, rotate by θ, place (the policy's action).
+    PickPlace = 0,
+    /// Release the rope, rise, and return to the observation pose the interrupted action
+    /// started from: asked by a source when the servo holds in [`ExecPhase::Holding`]. Its
+    /// pick/place fields are unused.
+    Recover = 1,
+}
+
+impl ActionKind {
+    pub fn from_u32(v: u32) -> Option<ActionKind> {
+        match v {
+            0 => Some(ActionKind::PickPlace),
+            1 => Some(ActionKind::Recover),
+            _ => None,
+        }
     }
 }
 
@@ -551,10 +599,13 @@ pub enum ExecPhase {
     Fault = 13,
     /// Moving back to the observation pose.
     Return = 14,
+    /// Stopped off the observation pose (an action whose source died, or a servo restarted
+    /// mid-action) and still: the arm holds until a source asks for an [`ActionKind::Recover`].
+    Holding = 15,
 }
 
 impl ExecPhase {
-    const ALL: [ExecPhase; 15] = [
+    const ALL: [ExecPhase; 16] = [
         ExecPhase::Unset,
         ExecPhase::NoRobot,
         ExecPhase::Idle,
@@ -570,6 +621,7 @@ impl ExecPhase {
         ExecPhase::Stopping,
         ExecPhase::Fault,
         ExecPhase::Return,
+        ExecPhase::Holding,
     ];
     pub fn from_u32(v: u32) -> ExecPhase {
         Self::ALL.get(v as usize).copied().unwrap_or(ExecPhase::Unset)
@@ -621,10 +673,15 @@ pub enum ExecReason {
     /// A heartbeat from another incarnation of the running action's source: its sender died
     /// and was restarted; stopped as on a heartbeat timeout.
     SourceRestarted = 14,
+    /// A pick–rotate–place while the arm holds off the observation pose ([`ExecPhase::Holding`]):
+    /// a [`ActionKind::Recover`] comes first.
+    NotAtObservationPose = 15,
+    /// An [`ActionV2::kind`] this servo does not know.
+    UnknownKind = 16,
 }
 
 impl ExecReason {
-    const ALL: [ExecReason; 15] = [
+    const ALL: [ExecReason; 17] = [
         ExecReason::None,
         ExecReason::NoRobot,
         ExecReason::ActionNotValid,
@@ -640,6 +697,8 @@ impl ExecReason {
         ExecReason::Busy,
         ExecReason::ObservationBeforeSettle,
         ExecReason::SourceRestarted,
+        ExecReason::NotAtObservationPose,
+        ExecReason::UnknownKind,
     ];
     pub fn from_u32(v: u32) -> ExecReason {
         Self::ALL.get(v as usize).copied().unwrap_or(ExecReason::None)

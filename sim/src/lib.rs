@@ -191,6 +191,36 @@ pub fn run(ctx: &mut Context) -> anyhow::Result<()> {
             }
         }
     }
+    // The controller outlives its client, as a real one does: it keeps cycling (the arm obeying
+    // the servo's last stop) until the servo's writes have stopped for 100 ms, 2 s at most, so a
+    // set stopping all at once (SIGTERM to all, the launcher's death) still brings the arm to
+    // rest on the controller's side.
+    let t_end = monotonic_ns();
+    let (mut inputs, mut t_input) = (server.inputs_applied(), t_end);
+    loop {
+        let now = monotonic_ns();
+        if now - t_end > 2_000_000_000 || now - t_input > 100_000_000 {
+            break;
+        }
+        let closed = server.cycle(|io| {
+            ctl.step(io);
+            gripper_closed(io.table)
+        });
+        if let Some(w) = world.as_mut() {
+            let tcp = ctl.model().fk(&ctl.q_rad());
+            w.step(&tcp, closed)?;
+        }
+        let n = server.inputs_applied();
+        if n != inputs {
+            (inputs, t_input) = (n, monotonic_ns());
+        }
+        match timer.as_mut() {
+            Some(t) => {
+                let _ = t.wait();
+            }
+            None => std::thread::sleep(std::time::Duration::from_millis(2)),
+        }
+    }
     server.shutdown();
     if let Some(mut cam) = camera.take() {
         eprintln!("hitch-sim: {frames} camera frames, {} skipped (renderer busy)", cam.skipped);

@@ -156,3 +156,27 @@ fn hitch_check_accepts_a_tucked_wrap_and_rejects_the_untucked_one() {
     assert!(!o.status.success());
     assert!(text(&o).contains("X,Y,R"), "{}", text(&o));
 }
+
+#[test]
+fn faults_refuses_unknown_faults_and_judges_a_bad_config_run() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("faults");
+    let o = run("hitch", &["faults", "--runs", "1", "--out", out.to_str().unwrap(), "--only", "kill-everything"]);
+    assert!(!o.status.success());
+    assert!(text(&o).contains("unknown fault \"kill-everything\"") && text(&o).contains("rtde-cut"), "{}", text(&o));
+    // The one fault that needs no running set: the report says it passed, with the key named.
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap().to_path_buf();
+    let o = Command::new(bin("hitch"))
+        .current_dir(&root)
+        .args(["faults", "--runs", "2", "--out", out.to_str().unwrap(), "--only", "bad-config"])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", text(&o));
+    let report = std::fs::read_to_string(out.join("report.md")).unwrap();
+    assert!(report.contains("| bad-config |") && report.contains("| 2/2 |"), "{report}");
+    let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    let runs = v["runs"].as_array().unwrap();
+    assert_eq!(runs.len(), 2);
+    assert!(runs[0]["notes"][0].as_str().unwrap().contains("unknown key"), "{}", runs[0]);
+    assert!(runs[1]["notes"][0].as_str().unwrap().contains("rate out of range"), "{}", runs[1]);
+}

@@ -265,7 +265,8 @@ fn a_hung_process_is_killed_and_restarted_and_the_next_hang_past_the_policy_stop
         assert!(t0.elapsed() < limit + Duration::from_secs(10), "hitch up did not give up and stop");
         std::thread::sleep(Duration::from_millis(50));
     };
-    assert!(!exit.success(), "hitch up must exit non-zero when it gives up: {exit}");
+    // 4: the give-up status (hitch::launcher::GAVE_UP_EXIT).
+    assert_eq!(exit.code(), Some(4), "hitch up must exit with the give-up status when it gives up: {exit}");
     let last = status().unwrap();
     assert_eq!(last["state"], "gave-up", "{last}");
     assert_eq!(last["hangs"], 2, "{last}");

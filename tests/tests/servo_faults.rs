@@ -1,10 +1,11 @@
 //! The servo process on the simulated cell over RTDE: a valid action from a command source runs to
 //! completion and the servo reports settled; when the command source dies mid-action the arm
 //! decelerates and is still within 50 ms after the heartbeat timeout (measured on the sim's
-//! ground-truth joint positions), releases the rope and returns to the observation pose before
-//! it reports settled, and does not move again until a fresh action. A servo killed
-//! (kill -9) or terminated (SIGTERM) mid-motion leaves the arm still: the controller's RTDE
-//! watchdog, or the servo's own controlled stop; a restarted servo never resumes the action.
+//! ground-truth joint positions), then holds there (phase Holding) without moving until a source
+//! asks for a recovery, which releases the rope and returns to the observation pose before it
+//! reports settled. A servo killed (kill -9) or terminated (SIGTERM) mid-motion leaves the arm
+//! still: the controller's RTDE watchdog, or the servo's own controlled stop; a restarted servo
+//! keeps its predecessor's seqs, holds, and never resumes the action.
 
 use hitch_bus::testing::TestDomain;
 use hitch_bus::Bus;
@@ -56,6 +57,11 @@ fn source(cfg: &std::path::Path, pick: [f32; 3], place: [f32; 3]) -> Child {
         .stdout(Stdio::null())
         .spawn()
         .unwrap()
+}
+
+/// A source that asks the holding servo to recover.
+fn recover_source(cfg: &std::path::Path) -> Child {
+    Command::new(bin("fault-action-source")).arg("--config").arg(cfg).arg("--recover").stdin(Stdio::null()).stdout(Stdio::null()).spawn().unwrap()
 }
 
 fn max_dq(a: &[f64; 6], b: &[f64; 6]) -> f64 {
@@ -136,9 +142,33 @@ fn servo_completes_an_action_and_stops_when_the_command_source_dies() {
     let t_kill_ns = monotonic_ns();
     let _ = src.kill();
     let _ = src.wait();
-    // The servo stops, then (nobody will follow the action up) releases the rope and returns to
-    // the observation pose by itself before it reports settled again.
+    // The servo stops and holds where the arm came to rest: no motion without a new action.
     let t3 = Instant::now();
+    loop {
+        assert!(t3.elapsed() < Duration::from_secs(10), "never held after the stop: {:?}\n{}", statuses.last(), logs(&run_dir));
+        std::thread::sleep(Duration::from_millis(5));
+        pump(&mut truth, &mut statuses);
+        if statuses.last().is_some_and(|s| s.phase == ExecPhase::Holding as u32) {
+            break;
+        }
+    }
+    let t_hold = monotonic_ns();
+    let th = Instant::now();
+    while th.elapsed() < Duration::from_millis(1000) {
+        std::thread::sleep(Duration::from_millis(5));
+        pump(&mut truth, &mut statuses);
+    }
+    let held: Vec<&SimGroundTruthV2> = truth.iter().filter(|g| g.header.t_capture_ns > t_hold).collect();
+    assert!(held.len() > 20, "too few ground-truth samples while holding");
+    for p in held.windows(2) {
+        assert!(max_dq(&p[0].q_rad, &p[1].q_rad) < 1e-4, "the arm moved while holding, with no new action");
+    }
+    assert!(statuses.iter().rev().take(5).all(|s| s.settled == 0), "settled while off the observation pose");
+    // A source asks for the recovery: the servo releases the rope and returns to the
+    // observation pose before it reports settled again.
+    let _ = src.kill();
+    let _ = src.wait();
+    src = recover_source(&cfg);
     let resettled = loop {
         assert!(t3.elapsed() < Duration::from_secs(30), "never settled again after the stop: {:?}\n{}", statuses.last(), logs(&run_dir));
         std::thread::sleep(Duration::from_millis(5));
@@ -174,6 +204,9 @@ fn servo_completes_an_action_and_stops_when_the_command_source_dies() {
         let d = max_dq(&p[0].q_rad, &p[1].q_rad);
         assert!(d < 1e-4, "arm moved {d} rad between samples after the re-settle");
     }
+    // The recovery's source goes (two live sources under one id would look like a restart).
+    let _ = src.kill();
+    let _ = src.wait();
     // 3. The RTDE link is cut mid-action (the controller dies; the launcher restarts it): the
     // servo reports the link lost, reconnects to the new controller, and commands no motion.
     statuses.clear();
@@ -200,8 +233,8 @@ fn servo_completes_an_action_and_stops_when_the_command_source_dies() {
         std::thread::sleep(Duration::from_millis(10));
         pump(&mut truth, &mut statuses);
         let lost = statuses.iter().any(|s| s.outcome == ExecOutcome::Failed as u32 && s.reason == ExecReason::RtdeLost as u32);
-        // Settled again = connected to the new controller, holding.
-        if lost && statuses.iter().rev().take(3).any(|s| s.settled == 1) {
+        // Connected to the new controller (which starts at the observation pose), holding.
+        if lost && statuses.iter().rev().take(3).any(|s| s.settled == 1 || s.phase == ExecPhase::Holding as u32) {
             break true;
         }
     };
@@ -315,7 +348,8 @@ fn a_servo_killed_or_terminated_mid_motion_leaves_the_arm_still_and_never_resume
         std::thread::sleep(Duration::from_millis(10));
         drain(gt, st, &mut truth, &mut statuses);
         let (pid, state, restarts) = servo_status(&run_dir);
-        let from_new = statuses.iter().any(|s| s.header.t_publish_ns > t_kill_ns && s.settled == 1);
+        // The successor knows its predecessor's action was interrupted: it holds off the pose.
+        let from_new = statuses.iter().any(|s| s.header.t_publish_ns > t_kill_ns && s.phase == ExecPhase::Holding as u32);
         if pid != pid0 && state == "running" && restarts == restarts0 + 1 && from_new {
             break pid;
         }
@@ -337,7 +371,19 @@ fn a_servo_killed_or_terminated_mid_motion_leaves_the_arm_still_and_never_resume
     assert!(resumed.is_none(), "the restarted servo ran an action: {resumed:?}");
     // It was the controller's watchdog that ended the program (as on a UR).
     assert!(watchdog_stops(&run_dir) > watchdog_before, "{}", logs(&run_dir).lines().filter(|l| l.contains("sim-controller")).collect::<Vec<_>>().join("\n"));
+    // The successor continued the predecessor's seqs: the interrupted action's seq is handled.
+    assert!(statuses.iter().filter(|s| s.header.t_publish_ns > t_kill_ns).all(|s| s.action_seq >= 1), "the restarted servo forgot its predecessor's seqs");
     drop(src);
+    // A recovery brings it back to the observation pose, settled, for the next action.
+    let rec = Guard(recover_source(&cfg));
+    statuses.clear();
+    let t = Instant::now();
+    while !statuses.iter().any(|s| s.outcome == ExecOutcome::Done as u32 && s.settled == 1) {
+        assert!(t.elapsed() < Duration::from_secs(30), "the recovery never completed: {:?}\n{}", statuses.last(), logs(&run_dir));
+        std::thread::sleep(Duration::from_millis(5));
+        drain(gt, st, &mut truth, &mut statuses);
+    }
+    drop(rec);
 
     // 2. SIGTERM mid-motion: the servo's own controlled stop (the controller-clocked package
     // wait is interrupted, which is no link loss), a Shutdown status, a clean exit, and the

@@ -223,8 +223,14 @@ impl Writer {
 pub fn read_manifest(dir: &Path) -> Result<Manifest, RecordingError> {
     let path = dir.join("recording.json");
     let text = std::fs::read_to_string(&path).map_err(|source| RecordingError::Io { path: path.clone(), source })?;
+    parse_manifest(&text, &path)
+}
+
+/// Parses and checks a manifest's text; `path` is only used in messages.
+pub fn parse_manifest(text: &str, path: &Path) -> Result<Manifest, RecordingError> {
+    let path = path.to_path_buf();
     let m: Manifest =
-        serde_json::from_str(&text).map_err(|e| RecordingError::Invalid { path: path.clone(), detail: e.to_string() })?;
+        serde_json::from_str(text).map_err(|e| RecordingError::Invalid { path: path.clone(), detail: e.to_string() })?;
     let bad = |detail: String| Err(RecordingError::Invalid { path: path.clone(), detail });
     if m.format != FORMAT {
         return bad(format!("format {:?} is not {FORMAT:?}", m.format));
@@ -244,21 +250,24 @@ pub fn read_manifest(dir: &Path) -> Result<Manifest, RecordingError> {
     Ok(m)
 }
 
+/// One line of `frames.jsonl` (line number `n`, from 1, for messages).
+pub fn parse_frame_line(line: &str, path: &Path, n: usize) -> Result<FrameEntry, RecordingError> {
+    serde_json::from_str(line).map_err(|e| RecordingError::Invalid { path: path.to_path_buf(), detail: format!("line {n}: {e}") })
+}
+
 /// Loads a whole recording into memory (replay must not touch the disk per frame).
 pub fn load(dir: &Path) -> Result<(Manifest, Vec<Frame>), RecordingError> {
     let manifest = read_manifest(dir)?;
     let path = dir.join("frames.jsonl");
     let file = std::fs::File::open(&path).map_err(|source| RecordingError::Io { path: path.clone(), source })?;
-    let mut frames = Vec::with_capacity(manifest.frame_count);
+    // The count is the file's word: it sizes no allocation beyond what a replay plausibly holds.
+    let mut frames = Vec::with_capacity(manifest.frame_count.min(4096));
     for (n, line) in std::io::BufReader::new(file).lines().enumerate() {
         let line = line.map_err(|source| RecordingError::Io { path: path.clone(), source })?;
         if line.trim().is_empty() {
             continue;
         }
-        let entry: FrameEntry = serde_json::from_str(&line).map_err(|e| RecordingError::Invalid {
-            path: path.clone(),
-            detail: format!("line {}: {e}", n + 1),
-        })?;
+        let entry = parse_frame_line(&line, &path, n + 1)?;
         let rgb = hitch_npy::read::<u8>(&rgb_path(dir, entry.index))?;
         rgb.expect_shape(&rgb_path(dir, entry.index), &[Some(IMAGE_HEIGHT_PX), Some(IMAGE_WIDTH_PX), Some(3)])?;
         let depth = hitch_npy::read::<u16>(&depth_path(dir, entry.index))?;

@@ -26,6 +26,7 @@ use hitch_demos::expert::{diagram, Expert, ExpertParams, RopeView};
 use hitch_runtime::Context;
 use rt_config::clock::monotonic_ns;
 use serde::Serialize;
+use hitch_runtime::recovery::{Recovery, RecoveryPoll};
 use shared_types::{services, ActionStatus, ActionV2, ExecOutcome, ExecutionStatusV2, HealthState, KeypointSetV2, KeypointStatus, SimGroundTruthV2};
 use std::time::Duration;
 
@@ -63,8 +64,10 @@ enum State {
     WaitSettled { after_seq: Option<u64> },
     /// Settled at `t_ns`; waiting for an observation captured after `t_ns + settle`.
     Observe { not_before_ns: u64, after_action: bool },
-    /// Action `seq` published at `t_ns`.
-    Executing { seq: u64, t_ns: u64 },
+    /// Action `seq` published at `t_ns`, to the servo of incarnation `servo`.
+    Executing { seq: u64, t_ns: u64, servo: u64 },
+    /// A recovery (back to the observation pose) asked of the servo.
+    Recovering(Recovery),
 }
 
 /// Pixel of a base-frame point in the keypoint set's camera.
@@ -103,6 +106,8 @@ pub fn run(ctx: &mut Context) -> anyhow::Result<()> {
     let mut resumed = false;
     let mut log: Vec<ActionRecord> = Vec::new();
     let mut stop: Option<String> = None;
+    // Recoveries the servo turned down in a row (the episode stops at recovery::MAX_REFUSALS).
+    let mut recovery_refusals = 0u32;
 
     let finished = loop {
         if shutdown_requested() {
@@ -127,6 +132,20 @@ pub fn run(ctx: &mut Context) -> anyhow::Result<()> {
         }
         match state {
             State::WaitSettled { after_seq } => {
+                // The servo holds off the observation pose (an action of ours or of a
+                // predecessor was interrupted): ask it to recover first.
+                match Recovery::ask_if_holding(&mut actions, es.as_ref(), t_start, monotonic_ns()) {
+                    Some(Ok(r)) => {
+                        eprintln!("hitch-expert: the servo holds off the observation pose: recovery asked for (action {})", r.seq);
+                        state = State::Recovering(r);
+                        continue;
+                    }
+                    Some(Err(e)) => {
+                        stop = Some(format!("cannot publish the recovery: {e}"));
+                        break true;
+                    }
+                    None => {}
+                }
                 let ours = |s: &ExecutionStatusV2| match after_seq {
                     Some(seq) => s.last_completed_action_seq == seq,
                     None => s.header.t_publish_ns > t_start,
@@ -223,9 +242,41 @@ pub fn run(ctx: &mut Context) -> anyhow::Result<()> {
                     duration_s: 0.0,
                 });
                 eprintln!("hitch-expert: action {published_seq} ({}) from keypoint set {}", a.phase.name(), kp.header.seq);
-                state = State::Executing { seq: published_seq, t_ns: monotonic_ns() };
+                state = State::Executing { seq: published_seq, t_ns: monotonic_ns(), servo: es.map_or(0, |s| s.header.incarnation) };
             }
-            State::Executing { seq, t_ns } => {
+            State::Recovering(r) => match r.poll(es.as_ref(), now, timeout_ns, &mut recovery_refusals) {
+                RecoveryPoll::Pending => {}
+                RecoveryPoll::Done(seq) => {
+                        // The rope as it lies after the interruption: the expert takes it over.
+                        expert = None;
+                        resumed = true;
+                    state = State::WaitSettled { after_seq: Some(seq) };
+                }
+                // Turned down for now (the link is down, the arm not yet at rest): asked again
+                // once the servo holds again.
+                RecoveryPoll::Refused(why) => {
+                    eprintln!("hitch-expert: {why}: asking again once the servo holds");
+                    state = State::WaitSettled { after_seq: None };
+                }
+                RecoveryPoll::ServoRestarted => state = State::WaitSettled { after_seq: None },
+                RecoveryPoll::GiveUp(why) => {
+                    stop = Some(why);
+                    break true;
+                }
+            },
+            State::Executing { seq, t_ns, servo } => {
+                if es.is_some_and(|s| s.header.incarnation != servo) {
+                    // The servo restarted: the action is lost (the new servo never runs it).
+                    // The expert takes the rope over as it lies, once the servo is settled.
+                    if let Some(r) = log.last_mut() {
+                        r.outcome = "servo restarted".into();
+                    }
+                    eprintln!("hitch-expert: the servo restarted during action {seq}: taking over afresh");
+                    expert = None;
+                    resumed = true;
+                    state = State::WaitSettled { after_seq: None };
+                    continue;
+                }
                 let s = es.filter(|s| s.action_seq == seq);
                 let outcome = s.map(|s| ExecOutcome::from_u32(s.outcome));
                 let rec = log.last_mut();

@@ -28,6 +28,7 @@ use hitch_policy::{ActionSpace, Camera};
 use hitch_runtime::Context;
 use rt_config::clock::monotonic_ns;
 use serde::Serialize;
+use hitch_runtime::recovery::{Recovery, RecoveryPoll};
 use shared_types::{services, ActionStatus, ActionV2, ExecOutcome, ExecutionStatusV2, HealthState, KeypointSetV2, KeypointStatus, RgbdFrameV2};
 use std::path::{Path, PathBuf};
 use std::time::Duration;
@@ -219,7 +220,10 @@ enum State {
     WaitSettled { after_seq: Option<u64> },
     /// Settled: the first valid observation captured after `not_before_ns`.
     Observe { not_before_ns: u64 },
-    Executing { seq: u64, t_ns: u64 },
+    /// Action `seq` published at `t_ns`, to the servo of incarnation `servo`.
+    Executing { seq: u64, t_ns: u64, servo: u64 },
+    /// A recovery (back to the observation pose) asked of the servo.
+    Recovering(Recovery),
 }
 
 pub fn run(ctx: &mut Context) -> anyhow::Result<()> {
@@ -255,6 +259,8 @@ pub fn run(ctx: &mut Context) -> anyhow::Result<()> {
     let mut log: Vec<DecisionLog> = Vec::with_capacity(cfg.max_actions as usize + 1);
     let (mut n_actions, mut failures, mut missing_frames) = (0u32, 0u32, 0u64);
     let mut stop: Option<String> = None;
+    // Recoveries the servo turned down in a row (the episode stops at recovery::MAX_REFUSALS).
+    let mut recovery_refusals = 0u32;
     let mut done = false;
     let settle_ns = cfg.settle_ms * 1_000_000;
     let t_start = monotonic_ns();
@@ -312,6 +318,21 @@ pub fn run(ctx: &mut Context) -> anyhow::Result<()> {
         };
         match state {
             State::WaitSettled { after_seq } => {
+                // The servo holds off the observation pose (an action of ours or of a
+                // predecessor was interrupted): ask it to recover first.
+                match Recovery::ask_if_holding(&mut actions, es.as_ref(), t_start, monotonic_ns()) {
+                    Some(Ok(r)) => {
+                        eprintln!("hitch-inference: the servo holds off the observation pose: recovery asked for (action {})", r.seq);
+                            heartbeat.set(HealthState::Ok, "recovering");
+                        state = State::Recovering(r);
+                        continue;
+                    }
+                    Some(Err(e)) => {
+                        stop = Some(format!("cannot publish the recovery: {e}"));
+                        break true;
+                    }
+                    None => {}
+                }
                 // A fresh process (or a fresh observation after a failure): a settled status
                 // published after this process started, never a predecessor's stale one.
                 let ours = |s: &ExecutionStatusV2| after_seq.map_or(s.header.t_publish_ns > t_start, |a| s.last_completed_action_seq == a);
@@ -456,7 +477,7 @@ pub fn run(ctx: &mut Context) -> anyhow::Result<()> {
                         record(&entry, Some(a.pick_index as usize), Some(a.place_uv));
                         log.push(entry);
                         heartbeat.set(HealthState::Ok, "executing");
-                        state = State::Executing { seq, t_ns: t_pub };
+                        state = State::Executing { seq, t_ns: t_pub, servo: es.map_or(0, |s| s.header.incarnation) };
                     }
                     Err(e) => {
                         // A decision that cannot be made (NaN outputs, an action outside the
@@ -471,7 +492,34 @@ pub fn run(ctx: &mut Context) -> anyhow::Result<()> {
                     }
                 }
             }
-            State::Executing { seq, t_ns } => {
+            State::Recovering(r) => match r.poll(es.as_ref(), now, cfg.action_timeout_ms * 1_000_000, &mut recovery_refusals) {
+                RecoveryPoll::Pending => {}
+                RecoveryPoll::Done(seq) => {
+                    state = State::WaitSettled { after_seq: Some(seq) };
+                }
+                // Turned down for now (the link is down, the arm not yet at rest): asked again
+                // once the servo holds again.
+                RecoveryPoll::Refused(why) => {
+                    eprintln!("hitch-inference: {why}: asking again once the servo holds");
+                    state = State::WaitSettled { after_seq: None };
+                }
+                RecoveryPoll::ServoRestarted => state = State::WaitSettled { after_seq: None },
+                RecoveryPoll::GiveUp(why) => {
+                    stop = Some(why);
+                    break true;
+                }
+            },
+            State::Executing { seq, t_ns, servo } => {
+                if es.is_some_and(|s| s.header.incarnation != servo) {
+                    // The servo restarted: the action is lost (the new servo never runs it);
+                    // a fresh observation once it is settled (or a recovery first).
+                    if let Some(l) = log.last_mut() {
+                        l.outcome = Some("servo restarted".into());
+                    }
+                    eprintln!("hitch-inference: the servo restarted during action {seq}: observing afresh");
+                    state = State::WaitSettled { after_seq: None };
+                    continue;
+                }
                 let s = es.filter(|s| s.action_seq == seq);
                 let outcome = s.map(|s| ExecOutcome::from_u32(s.outcome));
                 match outcome {

@@ -13,6 +13,7 @@
 
 pub mod motion;
 pub mod robot;
+pub mod servo_core;
 pub mod stall_probe;
 
 use hitch_bus::{shutdown_requested, Publisher};
@@ -21,42 +22,11 @@ use hitch_telemetry::{RtHistograms, StageHistograms};
 use rt_config::clock::monotonic_ns;
 use rt_config::timer::{PeriodicTimer, TimerError};
 use shared_types::{
-    services, ActionStatus, ActionV2, ExecOutcome, ExecPhase, ExecReason, ExecutionStatusV2, HealthState,
+    services, ActionV2, ExecOutcome, ExecPhase, ExecReason, ExecutionStatusV2, HealthState,
 };
 
-/// Checks that an action may be executed at all (before any robot-specific check).
-pub fn validate(a: &ActionV2, last_handled_seq: u64, now_ns: u64, max_age_ns: u64) -> Result<(), ExecReason> {
-    if a.status_code() != ActionStatus::Valid {
-        return Err(ExecReason::ActionNotValid);
-    }
-    if a.header.seq <= last_handled_seq {
-        return Err(ExecReason::StaleSeq);
-    }
-    let finite = a.pick_position_base_m.iter().all(|v| v.is_finite())
-        && a.place_position_base_m.iter().all(|v| v.is_finite())
-        && a.grasp_yaw_rad.is_finite()
-        && a.rotation_theta_rad.is_finite();
-    if !finite {
-        return Err(ExecReason::NonFinite);
-    }
-    if a.rotation_theta_rad.abs() > core::f32::consts::FRAC_PI_2 + 1e-6 {
-        return Err(ExecReason::OutsideWorkspace);
-    }
-    if a.header.t_capture_ns == 0 || now_ns.saturating_sub(a.header.t_capture_ns) > max_age_ns {
-        return Err(ExecReason::ObservationTooOld);
-    }
-    Ok(())
-}
-
-/// What the servo last did, as published on the status topic.
-#[derive(Debug, Clone, Copy)]
-struct LastAction {
-    seq: u64,
-    frame_seq: u64,
-    t_capture_ns: u64,
-    outcome: ExecOutcome,
-    reason: ExecReason,
-}
+pub use servo_core::validate;
+use servo_core::LastAction;
 
 fn publish_status(
     publisher: &mut Publisher<ExecutionStatusV2>,
@@ -191,6 +161,7 @@ pub fn run(ctx: &mut Context) -> anyhow::Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use shared_types::ActionStatus;
 
     fn action(seq: u64) -> ActionV2 {
         // SAFETY: all-zero is a valid ActionV2.
@@ -239,56 +210,57 @@ mod tests {
     }
 }
 
-enum Mode {
-    /// Holding where the arm is (the observation pose after a completed action).
-    Idle,
-    /// An accepted action being planned (IK, the min-jerk path, joint-limit fitting) on a helper
-    /// thread; the arm holds. The loop takes over the finished plan.
-    Planning { job: std::thread::JoinHandle<Result<robot::Execution, robot::LinkError>>, source: usize, incarnation: u64, started_ns: u64 },
-    /// Running an action of `source`'s incarnation `incarnation` (its header's).
-    Executing { exec: robot::Execution, source: usize, incarnation: u64 },
-    /// Decelerating along the current path after `why`; then holding, or (the action's source
-    /// died) recovering to `home`, the observation pose the action started from.
-    Stopping { why: ExecReason, home: Option<[f64; 6]> },
-    /// After a stop whose sender died: releasing the rope and returning to the observation
-    /// pose; only then settled (for the source's next incarnation).
-    Recovering { exec: robot::Execution },
+/// What a restarted servo needs from its predecessor (`<run_dir>/servo_state.json`): the last
+/// seq it handled (no action is ever executed twice), the last it completed, and the observation
+/// joints of an action it left unfinished (the arm holds until a recovery).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct PersistedState {
+    pub last_seq: u64,
+    pub last_completed: u64,
+    pub interrupted_home_rad: Option<[f64; 6]>,
 }
 
-/// One cycle of an execution (an action or a recovery).
-enum Stepped {
-    /// Send this (moving, or holding at the end until the arm is still).
-    Command(robot::Command),
-    /// The motion is complete and the arm still.
-    Still,
-    /// The next target failed the per-cycle checks: stop.
-    Failed,
-}
+pub const STATE_FILE: &str = "servo_state.json";
 
-fn step_execution(exec: &mut robot::Execution, model: &ur_kinematics::UrModel, dt_s: f64, st: &robot::RobotState, phase: &mut ExecPhase) -> Stepped {
-    match exec.step(model, dt_s) {
-        Ok(Some(c)) => {
-            *phase = exec.phase;
-            Stepped::Command(c)
+/// The predecessor's state in `run_dir`, if it left one that parses.
+pub fn read_persisted(run_dir: &std::path::Path) -> Option<PersistedState> {
+    let text = std::fs::read_to_string(run_dir.join(STATE_FILE)).ok()?;
+    match serde_json::from_str::<PersistedState>(&text) {
+        Ok(s) if s.interrupted_home_rad.is_none_or(|h| h.iter().all(|v| v.is_finite())) => Some(s),
+        _ => {
+            eprintln!("hitch-servo: {} is unreadable: starting without a predecessor's state", run_dir.join(STATE_FILE).display());
+            None
         }
-        Ok(None) if st.still() => Stepped::Still,
-        Ok(None) => {
-            *phase = ExecPhase::Settling;
-            Stepped::Command(robot::Command::hold(st.gripper_closed()))
-        }
-        Err(_) => Stepped::Failed,
     }
 }
 
-/// Stops whose action nobody will follow up: the servo takes the arm home itself.
-fn recovers_after(why: ExecReason) -> bool {
-    matches!(why, ExecReason::HeartbeatTimeout | ExecReason::SourceRestarted)
+/// A helper thread that writes the state file (tmp + rename) whenever the loop hands it a new
+/// one: the loop's side is a `try_send` of a `Copy` value, no I/O.
+fn state_writer(run_dir: Option<std::path::PathBuf>) -> Option<std::sync::mpsc::SyncSender<PersistedState>> {
+    let dir = run_dir?;
+    let (tx, rx) = std::sync::mpsc::sync_channel::<PersistedState>(8);
+    std::thread::Builder::new()
+        .name("servo-state".into())
+        .spawn(move || {
+            while let Ok(mut s) = rx.recv() {
+                while let Ok(newer) = rx.try_recv() {
+                    s = newer;
+                }
+                let tmp = dir.join(".servo_state.json.tmp");
+                if let Ok(text) = serde_json::to_string(&s) {
+                    if std::fs::write(&tmp, text).is_ok() {
+                        let _ = std::fs::rename(&tmp, dir.join(STATE_FILE));
+                    }
+                }
+            }
+        })
+        .ok()?;
+    Some(tx)
 }
 
-/// Heartbeat slots per source id (ProcessId codes are small).
-const SOURCES: usize = 16;
-
-/// The servo on a real (or simulated) UR controller over RTDE.
+/// The servo on a real (or simulated) UR controller over RTDE: the shell around
+/// [`servo_core::ServoCore`] (the link, helper threads for connecting and planning, status,
+/// heartbeats, histograms).
 #[allow(clippy::too_many_arguments)]
 fn run_robot(
     ctx: &mut Context,
@@ -301,23 +273,40 @@ fn run_robot(
     [st_period, st_age, st_cycle, st_connect, st_plan]: [hitch_telemetry::StageId; 5],
 ) -> anyhow::Result<()> {
     use robot::{Command, RobotLink};
+    use servo_core::{Event, Offer, ServoCore};
     use shared_types::{HeartbeatV3, RobotStateV2};
     let cfg = ctx.config.servo.clone();
     let model = ur_kinematics::UrModel::ur10e().with_tool(nalgebra::Isometry3::translation(0.0, 0.0, cfg.tcp_offset_m));
     let params = motion::MotionParams { lift_m: cfg.lift_m, ..motion::MotionParams::default() };
     let hb_sub = ctx.bus.subscriber::<HeartbeatV3>(services::HEARTBEAT)?;
     let mut state_pub = ctx.bus.publisher::<RobotStateV2>(services::ROBOT_STATE)?;
-    let max_age_ns = cfg.max_observation_age_ms * 1_000_000;
-    let hb_timeout_ns = cfg.heartbeat_timeout_ms * 1_000_000;
     let stale_ns = cfg.rtde_timeout_ms * 1_000_000;
     let mut timer = PeriodicTimer::new(1_000_000_000 / cfg.rate_hz as u64)?.with_spin_ns(cfg.spin_us * 1_000);
     let dt_s = 1.0 / cfg.rate_hz as f64;
-    let mut last_seen_ns = [0u64; SOURCES];
+    let mut core = ServoCore::new(
+        model,
+        servo_core::CoreConfig {
+            dt_s,
+            max_observation_age_ns: cfg.max_observation_age_ms * 1_000_000,
+            heartbeat_timeout_ns: cfg.heartbeat_timeout_ms * 1_000_000,
+            stop_decel_rad_s2: STOP_DECEL_RAD_S2,
+        },
+    );
+    // A predecessor's bookkeeping (this servo restarted): its seqs stay handled, and an action
+    // it left unfinished leaves the arm holding until a recovery.
+    if let Some(p) = ctx.run_dir.as_deref().and_then(read_persisted) {
+        eprintln!("hitch-servo: continuing after seq {} (last completed {}){}", p.last_seq, p.last_completed, if p.interrupted_home_rad.is_some() { "; its action was interrupted: holding until a recovery" } else { "" });
+        core.resume(p.last_seq, p.last_completed, p.interrupted_home_rad);
+    }
+    let persist = state_writer(ctx.run_dir.clone());
+    let mut persisted = PersistedState { last_seq: core.last().seq, last_completed: core.last_completed(), interrupted_home_rad: core.in_flight_home() };
     let mut link: Option<RobotLink> = None;
     let mut next_connect_ns = 0u64;
     // A connection being made off the loop: (thread, when it started).
     let mut connecting: Option<std::thread::JoinHandle<Result<RobotLink, robot::LinkError>>> = None;
     let mut connect_started_ns = 0u64;
+    // The plan being computed off the loop (an accepted action or recovery), and when it began.
+    let mut planning: Option<(std::thread::JoinHandle<Result<robot::Execution, robot::LinkError>>, u64)> = None;
     // Cycles over the period, and the gaps a probe thread on another CPU saw: a long cycle
     // inside a gap was the machine's stall, not the servo's (written at exit).
     let long_cycles = stall_probe::IntervalLog::default();
@@ -325,11 +314,7 @@ fn run_robot(
     // The loop's CPUs, for its helper threads (an Arc: handing it over copies no list).
     let loop_cpus: std::sync::Arc<[usize]> = cfg.rt.cpus.clone().into();
     let robot_host: std::sync::Arc<str> = cfg.robot_host.as_str().into();
-    let mut mode = Mode::Idle;
-    let mut last = LastAction { seq: 0, frame_seq: 0, t_capture_ns: 0, outcome: ExecOutcome::None, reason: ExecReason::None };
-    let mut last_completed = 0u64;
-    let mut t_settled_ns = 0u64;
-    let mut phase = ExecPhase::Idle;
+    let model_shared = std::sync::Arc::new(model);
     let mut missed_total = 0u64;
     let mut cycle = 0u64;
     let period_ns = 1_000_000_000 / cfg.rate_hz as u64;
@@ -338,8 +323,6 @@ fn run_robot(
     let package_wait = std::time::Duration::from_nanos(5 * period_ns);
     let mut prev_woke_ns = 0u64;
     let mut t_ctrl_prev_s = 0.0f64;
-    let mut last_cmd = Command::hold(false);
-    let mut source_replaced = false;
     heartbeat.set(HealthState::Starting, "connecting to the controller");
 
     while !shutdown_requested() {
@@ -387,17 +370,7 @@ fn run_robot(
         cycle += 1;
         let now = monotonic_ns();
         while let Some(h) = hb_sub.receive()? {
-            let id = h.header.source as usize;
-            if id < SOURCES {
-                last_seen_ns[id] = now;
-            }
-            // A beat under the running action's source id from another incarnation: the sender
-            // died and its successor is up (a restart faster than the heartbeat timeout).
-            if let Mode::Executing { source, incarnation, .. } | Mode::Planning { source, incarnation, .. } = &mode {
-                if id == *source && h.header.incarnation != *incarnation {
-                    source_replaced = true;
-                }
-            }
+            core.heartbeat(h.header.source as usize, h.header.incarnation, now);
         }
 
         // The link: (re)connect when down; a stale or broken link ends any motion at once (the
@@ -452,16 +425,11 @@ fn run_robot(
             link = None;
             // Nothing of the old link is ever re-sent; the timer paces the reconnects from now
             // (rebuilt: it has not run while the controller clocked the loop).
-            last_cmd = Command::hold(false);
             prev_woke_ns = 0;
             timer = PeriodicTimer::new(1_000_000_000 / cfg.rate_hz as u64)?.with_spin_ns(cfg.spin_us * 1_000);
             next_connect_ns = monotonic_ns() + 200_000_000;
             heartbeat.set(HealthState::Fault, "RTDE link lost; reconnecting");
-            if !matches!(mode, Mode::Idle) {
-                last.outcome = ExecOutcome::Failed;
-                last.reason = ExecReason::RtdeLost;
-                mode = Mode::Idle;
-            }
+            core.link_lost();
         }
 
         while let Some(a) = actions.receive()? {
@@ -469,39 +437,26 @@ fn run_robot(
             hist.record(st_age, now.saturating_sub(a.header.t_capture_ns));
             heartbeat.inputs_received += 1;
             heartbeat.last_input_seq = a.header.seq;
-            let answer = |reason| LastAction { seq: a.header.seq, frame_seq: a.frame_seq, t_capture_ns: a.header.t_capture_ns, outcome: ExecOutcome::Rejected, reason };
-            let verdict = validate(&a, last.seq, now, max_age_ns).and_then(|()| match (&mode, link.as_ref()) {
-                (_, None) => Err(ExecReason::RtdeLost),
-                (Mode::Idle, Some(l)) if l.state.protective_stop() => Err(ExecReason::ProtectiveStop),
-                (Mode::Idle, Some(l)) => {
-                    let p = a.pick_position_base_m.map(f64::from);
-                    let q = a.place_position_base_m.map(f64::from);
-                    let (state, yaw, theta) = (l.state, f64::from(a.grasp_yaw_rad), f64::from(a.rotation_theta_rad));
+            match core.offer(&a, link.as_ref().map(|l| &l.state), now) {
+                Offer::Plan(req) => {
                     // A thread per accepted action (seconds apart), never per cycle.
-                    let cpus = loop_cpus.clone();
-                    std::thread::Builder::new()
-                        .name("servo-plan".into())
-                        .spawn(move || {
-                            stall_probe::leave_the_loop(&cpus);
-                            robot::Execution::new(&model, &state, p, yaw, theta, q, &params)
-                        })
-                        .map_err(|_| ExecReason::Unreachable)
-                }
-                _ => Err(ExecReason::Busy),
-            });
-            match verdict {
-                Ok(job) => {
-                    last = LastAction { outcome: ExecOutcome::InProgress, reason: ExecReason::None, ..answer(ExecReason::None) };
-                    mode = Mode::Planning { job, source: a.header.source as usize, incarnation: a.header.incarnation, started_ns: now };
-                    source_replaced = false;
-                    t_settled_ns = 0;
-                }
-                Err(reason) => {
-                    let ans = answer(reason);
-                    if reason != ExecReason::Busy {
-                        last.seq = last.seq.max(a.header.seq);
+                    let (cpus, m) = (loop_cpus.clone(), model_shared.clone());
+                    let spawned = std::thread::Builder::new().name("servo-plan".into()).spawn(move || {
+                        stall_probe::leave_the_loop(&cpus);
+                        req.plan(&m, &params)
+                    });
+                    match spawned {
+                        Ok(job) => planning = Some((job, now)),
+                        Err(_) => {
+                            heartbeat.errors += 1;
+                            if let Some(l) = link.as_ref() {
+                                core.planned(Err(robot::LinkError::Stale(std::time::Duration::ZERO)), &l.state, now);
+                            }
+                        }
                     }
-                    let _ = publish_status_full(&mut status, phase, &ans, last_completed, t_settled_ns);
+                }
+                Offer::Answer(ans) => {
+                    let _ = publish_status_full(&mut status, core.phase(), &ans, core.last_completed(), core.t_settled_ns());
                 }
             }
         }
@@ -509,144 +464,25 @@ fn run_robot(
         // One command per cycle, always (the keep-alive the program's watchdog needs).
         if let Some(l) = link.as_mut() {
             let st = l.state;
-            let cmd = match &mut mode {
-                Mode::Idle => {
-                    phase = ExecPhase::Idle;
-                    if st.still() && t_settled_ns == 0 && last.outcome != ExecOutcome::InProgress {
-                        t_settled_ns = monotonic_ns();
-                    }
-                    Command::hold(st.gripper_closed())
+            // A finished plan is the loop's again.
+            if planning.as_ref().is_some_and(|(j, _)| j.is_finished()) {
+                if let Some((job, started_ns)) = planning.take() {
+                    hist.record(st_plan, monotonic_ns().saturating_sub(started_ns));
+                    let result = job.join().unwrap_or(Err(robot::LinkError::Stale(std::time::Duration::ZERO)));
+                    core.planned(result, &st, now);
                 }
-                Mode::Planning { job, .. } if !job.is_finished() => {
-                    phase = ExecPhase::Idle;
-                    Command::hold(st.gripper_closed())
-                }
-                Mode::Planning { .. } => {
-                    // The plan is the loop's again (the match guard above saw the job finished).
-                    if let Mode::Planning { job, source, incarnation, started_ns } = std::mem::replace(&mut mode, Mode::Idle) {
-                        hist.record(st_plan, monotonic_ns().saturating_sub(started_ns));
-                        let src_age = now.saturating_sub(last_seen_ns[source.min(SOURCES - 1)]);
-                        let reject = |last: &mut LastAction, reason| {
-                            last.outcome = ExecOutcome::Rejected;
-                            last.reason = reason;
-                        };
-                        match job.join() {
-                            // Nothing has moved yet: a source that died meanwhile gets its action
-                            // failed without a recovery.
-                            Ok(Ok(_)) if source_replaced => {
-                                last.outcome = ExecOutcome::Failed;
-                                last.reason = ExecReason::SourceRestarted;
-                            }
-                            Ok(Ok(_)) if src_age > hb_timeout_ns => {
-                                last.outcome = ExecOutcome::Failed;
-                                last.reason = ExecReason::HeartbeatTimeout;
-                            }
-                            Ok(Ok(_)) if st.protective_stop() => {
-                                last.outcome = ExecOutcome::Failed;
-                                last.reason = ExecReason::ProtectiveStop;
-                            }
-                            Ok(Ok(exec)) => mode = Mode::Executing { exec, source, incarnation },
-                            Ok(Err(robot::LinkError::Plan(motion::PlanError::OutsideWorkspace { .. }))) => reject(&mut last, ExecReason::OutsideWorkspace),
-                            Ok(Err(robot::LinkError::Plan(motion::PlanError::NonFinite))) => reject(&mut last, ExecReason::NonFinite),
-                            Ok(Err(_)) | Err(_) => reject(&mut last, ExecReason::Unreachable),
-                        }
-                        if matches!(mode, Mode::Idle) {
-                            t_settled_ns = 0;
-                        }
-                    }
-                    Command::hold(st.gripper_closed())
-                }
-                Mode::Executing { exec, source, .. } => {
-                    let src_age = now.saturating_sub(last_seen_ns[(*source).min(SOURCES - 1)]);
-                    if st.protective_stop() {
-                        last.outcome = ExecOutcome::Failed;
-                        last.reason = ExecReason::ProtectiveStop;
-                        mode = Mode::Idle;
-                        Command::hold(st.gripper_closed())
-                    } else if source_replaced {
-                        // Once per event, not per cycle; no allocation.
-                        eprintln!("hitch-servo: command source {source} restarted mid-action: stopping");
-                        mode = Mode::Stopping { why: ExecReason::SourceRestarted, home: Some(exec.start_joints()) };
-                        phase = ExecPhase::Stopping;
-                        Command::stop(st.gripper_closed(), 10.0)
-                    } else if src_age > hb_timeout_ns {
-                        // Once per event, not per cycle; no allocation.
-                        if last_seen_ns[(*source).min(SOURCES - 1)] == 0 {
-                            eprintln!("hitch-servo: command source {source} never sent a heartbeat: stopping");
-                        } else {
-                            eprintln!("hitch-servo: command source {source} silent for {} ms: stopping", src_age / 1_000_000);
-                        }
-                        mode = Mode::Stopping { why: ExecReason::HeartbeatTimeout, home: Some(exec.start_joints()) };
-                        phase = ExecPhase::Stopping;
-                        Command::stop(st.gripper_closed(), 10.0)
-                    } else if !advance {
-                        // No package this cycle: the controller has not moved on, nor do we.
-                        last_cmd
-                    } else {
-                        match step_execution(exec, &model, dt_s, &st, &mut phase) {
-                            Stepped::Command(c) => c,
-                            Stepped::Still => {
-                                last.outcome = ExecOutcome::Done;
-                                last_completed = last.seq;
-                                t_settled_ns = monotonic_ns();
-                                mode = Mode::Idle;
-                                Command::hold(st.gripper_closed())
-                            }
-                            Stepped::Failed => {
-                                mode = Mode::Stopping { why: ExecReason::Unreachable, home: None };
-                                Command::stop(st.gripper_closed(), 10.0)
-                            }
-                        }
-                    }
-                }
-                Mode::Stopping { why, home } => {
-                    phase = ExecPhase::Stopping;
-                    if st.still() {
-                        last.outcome = ExecOutcome::Failed;
-                        last.reason = *why;
-                        let recovery = match home {
-                            Some(h) if recovers_after(*why) => match robot::Execution::recover(&model, &st, *h, &params) {
-                                Ok(e) => Some(e),
-                                Err(e) => {
-                                    // Once per event. The arm holds where it stopped; the next
-                                    // action plans from there.
-                                    eprintln!("hitch-servo: no way back to the observation pose ({e}): holding");
-                                    None
-                                }
-                            },
-                            _ => None,
-                        };
-                        mode = match recovery {
-                            Some(exec) => Mode::Recovering { exec },
-                            None => Mode::Idle,
-                        };
-                    }
-                    Command::stop(st.gripper_closed(), 10.0)
-                }
-                Mode::Recovering { exec } => {
-                    if st.protective_stop() {
-                        last.reason = ExecReason::ProtectiveStop;
-                        mode = Mode::Idle;
-                        Command::hold(st.gripper_closed())
-                    } else if !advance {
-                        last_cmd
-                    } else {
-                        match step_execution(exec, &model, dt_s, &st, &mut phase) {
-                            Stepped::Command(c) => c,
-                            Stepped::Still => {
-                                mode = Mode::Idle;
-                                Command::hold(st.gripper_closed())
-                            }
-                            Stepped::Failed => {
-                                mode = Mode::Stopping { why: last.reason, home: None };
-                                Command::stop(st.gripper_closed(), 10.0)
-                            }
-                        }
-                    }
-                }
-            };
-            last_cmd = cmd;
-            if l.send(&cmd).is_err() {
+            }
+            let c = core.step(&st, advance, now);
+            // Once per event, not per cycle; no allocation.
+            match c.event {
+                Some(Event::SourceRestarted { source }) => eprintln!("hitch-servo: command source {source} restarted mid-action: stopping"),
+                Some(Event::SourceSilent { source, never_beat: true, .. }) => eprintln!("hitch-servo: command source {source} never sent a heartbeat: stopping"),
+                Some(Event::SourceSilent { source, silent_ns, .. }) => eprintln!("hitch-servo: command source {source} silent for {} ms: stopping", silent_ns / 1_000_000),
+                Some(Event::TargetFailed) => eprintln!("hitch-servo: a target failed the per-cycle checks: stopping"),
+                Some(Event::NoWayBack) => eprintln!("hitch-servo: the way back to the observation pose failed: stopping"),
+                None => {}
+            }
+            if l.send(&c.cmd).is_err() {
                 heartbeat.errors += 1;
             }
             if cycle % 10 == 0 {
@@ -664,11 +500,23 @@ fn run_robot(
                     m.gripper_closed = u32::from(st.gripper_closed());
                 });
             }
+        } else if planning.as_ref().is_some_and(|(j, _)| j.is_finished()) {
+            // The link went while planning: the core has dropped the action (`link_lost`).
+            planning = None;
+        }
+        // What a successor would need, handed to the writer thread when it changes.
+        let now_state = PersistedState { last_seq: core.last().seq, last_completed: core.last_completed(), interrupted_home_rad: core.in_flight_home() };
+        if now_state != persisted {
+            if let Some(tx) = &persist {
+                if tx.try_send(now_state).is_ok() {
+                    persisted = now_state;
+                }
+            }
         }
 
         let now = monotonic_ns();
         if status_every.due(now) || cycle % 25 == 0 {
-            if publish_status_full(&mut status, phase, &last, last_completed, t_settled_ns).is_ok() {
+            if publish_status_full(&mut status, core.phase(), &core.last(), core.last_completed(), core.t_settled_ns()).is_ok() {
                 heartbeat.outputs_published += 1;
             }
         }
@@ -693,6 +541,10 @@ fn run_robot(
             "servo_own": cycles.len() - stalled,
             "probe_gaps_over_1ms": p.gaps.total(),
             "period_ns": period_ns,
+            // CLOCK_MONOTONIC [start, end] ns of each kept long cycle and probe gap: a tool
+            // can window them (hitch faults counts those around each fault).
+            "cycles": cycles,
+            "gaps": gaps,
         });
         eprintln!("hitch-servo: cycles over {} ms: {} ({} during a machine stall the probe saw, {} the servo's own); probe gaps > 1 ms: {}", period_ns / 1_000_000, long_cycles.total(), stalled, cycles.len() - stalled, p.gaps.total());
         if let Some(d) = &ctx.run_dir {
@@ -706,7 +558,7 @@ fn run_robot(
             while cycles < 500 {
                 cycles += 1;
                 let _ = l.poll();
-                let _ = l.send(&Command::stop(l.state.gripper_closed(), 10.0));
+                let _ = l.send(&Command::stop(l.state.gripper_closed(), STOP_DECEL_RAD_S2));
                 if l.state.still() {
                     break;
                 }
@@ -722,16 +574,24 @@ fn run_robot(
         }
         None => eprintln!("hitch-servo: termination requested with no controller link"),
     }
-    if !matches!(mode, Mode::Idle) {
-        last.outcome = ExecOutcome::Failed;
+    // A clean stop: the successor (if any) starts from where this one left the arm.
+    let final_state = PersistedState { last_seq: core.last().seq, last_completed: core.last_completed(), interrupted_home_rad: core.in_flight_home() };
+    if let Some(d) = &ctx.run_dir {
+        if let Ok(text) = serde_json::to_string(&final_state) {
+            let _ = std::fs::write(d.join(STATE_FILE), text);
+        }
     }
-    last.reason = ExecReason::Shutdown;
-    let _ = publish_status_full(&mut status, ExecPhase::Stopping, &last, last_completed, 0);
+    drop(persist);
+    core.shutdown();
+    let _ = publish_status_full(&mut status, ExecPhase::Stopping, &core.last(), core.last_completed(), 0);
     heartbeat.set(HealthState::Stopping, "termination requested");
     let _ = heartbeat.send_now();
     hist.finish()?;
     Ok(())
 }
+
+/// Deceleration of every stop the servo commands, rad/s² per joint.
+pub const STOP_DECEL_RAD_S2: f64 = 10.0;
 
 /// Waits for the controller's next state package (at most `wait`) and takes the newest the
 /// socket holds. `Ok(false)`: none came in time (the caller's stale check decides when that

@@ -57,6 +57,8 @@ pub enum LinkError {
     Plan(#[from] PlanError),
     #[error("target: {0}")]
     Target(#[from] TargetError),
+    #[error("the servo core stopped the action: {0:?}")]
+    Stopped(shared_types::ExecReason),
 }
 
 /// The controller's state as last received.
@@ -381,8 +383,12 @@ impl Execution {
 }
 
 /// Runs one pick–rotate–place action on the controller at `host` to completion (arm back at its
-/// start pose and still), at 500 Hz on an absolute-deadline timer. Used by `hitch servo execute`.
+/// start pose and still), at 500 Hz on an absolute-deadline timer, through the servo core (the
+/// servo process's checks, stops and per-cycle targets). Used by `hitch servo execute`.
+#[allow(clippy::too_many_arguments)]
 pub fn execute_once(host: &str, rtde_port: u16, script_port: u16, model: &UrModel, pick_m: [f64; 3], grasp_yaw_rad: f64, theta_rad: f64, place_m: [f64; 3], p: &MotionParams, mut on_phase: impl FnMut(ExecPhase)) -> Result<RobotState, LinkError> {
+    use crate::servo_core::{CoreConfig, Offer, PlanRequest, ServoCore};
+    use shared_types::{ActionKind, ActionStatus, ActionV2, ExecOutcome};
     let mut link = RobotLink::connect(host, rtde_port, script_port, Duration::from_secs(3))?;
     // Fresh state before planning.
     let t0 = Instant::now();
@@ -393,7 +399,41 @@ pub fn execute_once(host: &str, rtde_port: u16, script_port: u16, model: &UrMode
         }
         std::thread::sleep(Duration::from_millis(2));
     }
-    let mut exec = Execution::new(model, &link.state, pick_m, grasp_yaw_rad, theta_rad, place_m, p)?;
+    // This command is the action's only source: it beats every cycle.
+    const SOURCE: usize = shared_types::ProcessId::Tool as usize;
+    let mut core = ServoCore::new(
+        *model,
+        CoreConfig { dt_s: 0.002, max_observation_age_ns: u64::MAX, heartbeat_timeout_ns: 1_000_000_000, stop_decel_rad_s2: crate::STOP_DECEL_RAD_S2 },
+    );
+    let now = rt_config::clock::monotonic_ns();
+    core.heartbeat(SOURCE, 1, now);
+    // SAFETY: all-zero is a valid ActionV2 (plain numbers and text).
+    let mut a: ActionV2 = unsafe { core::mem::zeroed() };
+    a.header.seq = 1;
+    a.header.source = SOURCE as u32;
+    a.header.incarnation = 1;
+    a.header.t_capture_ns = now.max(1);
+    a.status = ActionStatus::Valid as u32;
+    a.kind = ActionKind::PickPlace as u32;
+    a.pick_position_base_m = pick_m.map(|v| v as f32);
+    a.grasp_yaw_rad = grasp_yaw_rad as f32;
+    a.rotation_theta_rad = theta_rad as f32;
+    a.place_position_base_m = place_m.map(|v| v as f32);
+    match core.offer(&a, Some(&link.state), now) {
+        Offer::Plan(PlanRequest::Action { state, .. }) => {
+            // The checks on the message; the plan from the command line's f64 numbers.
+            let req = PlanRequest::Action { state, pick_m, grasp_yaw_rad, theta_rad, place_m };
+            let exec = req.plan(model, p)?;
+            core.planned(Ok(exec), &link.state, now);
+            let last = core.last();
+            if last.outcome != ExecOutcome::InProgress {
+                return Err(LinkError::Stopped(last.reason));
+            }
+        }
+        Offer::Plan(_) => return Err(LinkError::Stopped(shared_types::ExecReason::UnknownKind)),
+        Offer::Answer(ans) if ans.reason == shared_types::ExecReason::ProtectiveStop => return Err(LinkError::ProtectiveStop(link.state.safety_mode)),
+        Offer::Answer(ans) => return Err(LinkError::Stopped(ans.reason)),
+    }
     let mut timer = rt_config::timer::PeriodicTimer::new(2_000_000).map_err(|_| LinkError::Stale(Duration::ZERO))?;
     let stale_after = Duration::from_millis(50);
     let mut phase = ExecPhase::Idle;
@@ -404,32 +444,45 @@ pub fn execute_once(host: &str, rtde_port: u16, script_port: u16, model: &UrMode
         }
         let now = rt_config::clock::monotonic_ns();
         if now.saturating_sub(link.state.t_received_ns) > stale_after.as_nanos() as u64 {
+            core.link_lost();
             break Err(LinkError::Stale(stale_after));
         }
-        if link.state.protective_stop() {
-            break Err(LinkError::ProtectiveStop(link.state.safety_mode));
-        }
         if !link.state.program_running {
+            core.link_lost();
             break Err(LinkError::ProgramStopped);
         }
-        match exec.step(model, 0.002) {
-            Ok(Some(c)) => {
-                if exec.phase != phase {
-                    phase = exec.phase;
-                    on_phase(phase);
-                }
-                if let Err(e) = link.send(&c) {
-                    break Err(e);
-                }
+        core.heartbeat(SOURCE, 1, now);
+        let c = core.step(&link.state, true, now);
+        if core.phase() != phase {
+            phase = core.phase();
+            on_phase(phase);
+        }
+        let last = core.last();
+        match last.outcome {
+            ExecOutcome::Done => {
+                let _ = link.send(&c.cmd);
+                break Ok(link.state);
             }
-            Ok(None) => {
-                // Hold at the end until the arm is still.
-                let _ = link.send(&Command::hold(false));
-                if link.state.still() {
-                    break Ok(link.state);
+            ExecOutcome::Failed if last.reason == shared_types::ExecReason::ProtectiveStop => break Err(LinkError::ProtectiveStop(link.state.safety_mode)),
+            ExecOutcome::Failed | ExecOutcome::Rejected => {
+                // Decelerate along the path until still; the program's watchdog stops the arm
+                // if we vanish.
+                let mut c = c;
+                for _ in 0..500 {
+                    let _ = link.send(&c.cmd);
+                    std::thread::sleep(Duration::from_millis(2));
+                    let _ = link.poll();
+                    c = core.step(&link.state, true, rt_config::clock::monotonic_ns());
+                    if link.state.still() && core.phase() != ExecPhase::Stopping {
+                        break;
+                    }
                 }
+                break Err(LinkError::Stopped(last.reason));
             }
-            Err(e) => break Err(e),
+            _ => {}
+        }
+        if let Err(e) = link.send(&c.cmd) {
+            break Err(e);
         }
     };
     match &result {
@@ -437,10 +490,10 @@ pub fn execute_once(host: &str, rtde_port: u16, script_port: u16, model: &UrMode
             let _ = link.quit();
         }
         Err(_) => {
-            // Decelerate along the path and hold; the program's watchdog stops it if we vanish.
-            for _ in 0..250 {
+            // Hold where it stopped; the program's watchdog stops it if we vanish.
+            for _ in 0..50 {
                 let _ = link.poll();
-                let _ = link.send(&Command::stop(exec.gripper_closed, 4.0));
+                let _ = link.send(&Command::stop(link.state.gripper_closed(), crate::STOP_DECEL_RAD_S2));
                 std::thread::sleep(Duration::from_millis(2));
             }
         }

@@ -3,7 +3,10 @@
 //! mid-action to check that the servo stops the arm. SIGUSR1 publishes the same action again
 //! (its original capture time: a stale observation), as a source replaying old data would.
 //!
-//! usage: fault-action-source --config F --pick X,Y,Z --place X,Y,Z [--theta-rad T]
+//! With `--recover` the one action is a recovery request instead (`ActionKind::Recover`: the
+//! servo, holding off the observation pose after a stop, goes back to it).
+//!
+//! usage: fault-action-source --config F (--pick X,Y,Z --place X,Y,Z [--theta-rad T] | --recover)
 
 use hitch_bus::Bus;
 use rt_config::clock::monotonic_ns;
@@ -27,8 +30,9 @@ fn main() {
     let args: Vec<String> = std::env::args().collect();
     let get = |k: &str| args.iter().position(|a| a == k).and_then(|i| args.get(i + 1)).cloned();
     let cfg = rt_config::Config::load(std::path::Path::new(&get("--config").expect("--config"))).expect("config");
-    let pick = xyz(&get("--pick").expect("--pick"));
-    let place = xyz(&get("--place").expect("--place"));
+    let recover = args.iter().any(|a| a == "--recover");
+    let pick = if recover { [0.0; 3] } else { xyz(&get("--pick").expect("--pick")) };
+    let place = if recover { [0.0; 3] } else { xyz(&get("--place").expect("--place")) };
     let theta: f32 = get("--theta-rad").and_then(|s| s.parse().ok()).unwrap_or(0.0);
     let bus = Bus::open(&cfg.bus, &format!("fault-source-{}", std::process::id()), ProcessId::Expert).expect("bus");
     let mut hb = bus.publisher::<HeartbeatV3>(services::HEARTBEAT).expect("heartbeat");
@@ -63,6 +67,11 @@ fn main() {
         }
         if beats == 6 || (t_action_ns != 0 && REPEAT.swap(false, Ordering::SeqCst)) {
             let _ = act.publish(|a| {
+                if recover {
+                    a.set_recover(t_action_ns);
+                    return;
+                }
+                a.kind = shared_types::ActionKind::PickPlace as u32;
                 a.header.t_capture_ns = t_action_ns;
                 a.frame_seq = 1;
                 a.keypoints_seq = 1;
