@@ -615,6 +615,22 @@ mod tests {
         o
     }
 
+    /// A core at the observation pose with action 1 (from incarnation 7) accepted and planned.
+    fn started() -> (ServoCore, Plant) {
+        let (mut core, plant) = (ServoCore::new(model(), cfg()), Plant::new());
+        core.heartbeat(SRC, 7, plant.now_ns);
+        assert!(matches!(offer_and_plan(&mut core, &plant, &action(1, plant.now_ns, ActionKind::PickPlace)), Offer::Plan(_)));
+        (core, plant)
+    }
+
+    /// The answer of an offer that must be answered at once.
+    fn answered(o: Offer) -> LastAction {
+        match o {
+            Offer::Answer(a) => a,
+            o => panic!("expected an answer, got {o:?}"),
+        }
+    }
+
     /// Runs cycles (the source's incarnation 7 beating each) until `until` or `max` cycles.
     fn run(core: &mut ServoCore, plant: &mut Plant, max: usize, beat: bool, until: impl FnMut(&ServoCore, &Plant) -> bool) -> usize {
         run_beating(core, plant, max, beat.then_some(7), until)
@@ -660,28 +676,20 @@ mod tests {
 
     #[test]
     fn a_second_action_while_one_runs_is_busy_and_a_repeated_seq_is_stale() {
-        let (mut core, mut plant) = (ServoCore::new(model(), cfg()), Plant::new());
-        core.heartbeat(SRC, 7, plant.now_ns);
-        offer_and_plan(&mut core, &plant, &action(1, plant.now_ns, ActionKind::PickPlace));
+        let (mut core, mut plant) = started();
         run(&mut core, &mut plant, 100, true, |_, _| false);
-        match core.offer(&action(2, plant.now_ns, ActionKind::PickPlace), Some(&plant.st), plant.now_ns) {
-            Offer::Answer(a) => assert_eq!((a.seq, a.outcome, a.reason), (2, ExecOutcome::Rejected, ExecReason::Busy)),
-            o => panic!("{o:?}"),
-        }
+        let a = answered(core.offer(&action(2, plant.now_ns, ActionKind::PickPlace), Some(&plant.st), plant.now_ns));
+        assert_eq!((a.seq, a.outcome, a.reason), (2, ExecOutcome::Rejected, ExecReason::Busy));
         // The running action's bookkeeping is untouched by the busy answer.
         assert_eq!((core.last().seq, core.last().outcome), (1, ExecOutcome::InProgress));
         run(&mut core, &mut plant, 20_000, true, |c, _| c.last().outcome == ExecOutcome::Done);
-        match core.offer(&action(1, plant.now_ns, ActionKind::PickPlace), Some(&plant.st), plant.now_ns) {
-            Offer::Answer(a) => assert_eq!(a.reason, ExecReason::StaleSeq),
-            o => panic!("{o:?}"),
-        }
+        let a = answered(core.offer(&action(1, plant.now_ns, ActionKind::PickPlace), Some(&plant.st), plant.now_ns));
+        assert_eq!(a.reason, ExecReason::StaleSeq);
     }
 
     #[test]
     fn a_silent_source_stops_the_arm_which_holds_until_a_recovery_takes_it_home() {
-        let (mut core, mut plant) = (ServoCore::new(model(), cfg()), Plant::new());
-        core.heartbeat(SRC, 7, plant.now_ns);
-        offer_and_plan(&mut core, &plant, &action(1, plant.now_ns, ActionKind::PickPlace));
+        let (mut core, mut plant) = started();
         // Well into the motion, then the source goes quiet.
         run(&mut core, &mut plant, 1500, true, |_, _| false);
         assert!(moving(&plant));
@@ -698,10 +706,8 @@ mod tests {
         let held = plant.st.q_rad;
         run(&mut core, &mut plant, 500, false, |_, p| moving(p));
         assert!(!moving(&plant) && plant.st.q_rad == held);
-        match core.offer(&action(2, plant.now_ns, ActionKind::PickPlace), Some(&plant.st), plant.now_ns) {
-            Offer::Answer(a) => assert_eq!(a.reason, ExecReason::NotAtObservationPose),
-            o => panic!("{o:?}"),
-        }
+        let a = answered(core.offer(&action(2, plant.now_ns, ActionKind::PickPlace), Some(&plant.st), plant.now_ns));
+        assert_eq!(a.reason, ExecReason::NotAtObservationPose);
         // The successor asks for the recovery (a new seq): home, jaws open, settled.
         core.heartbeat(SRC, 8, plant.now_ns);
         let mut r = action(3, plant.now_ns, ActionKind::Recover);
@@ -716,9 +722,7 @@ mod tests {
 
     #[test]
     fn a_restarted_source_stops_the_arm_at_its_first_beat() {
-        let (mut core, mut plant) = (ServoCore::new(model(), cfg()), Plant::new());
-        core.heartbeat(SRC, 7, plant.now_ns);
-        offer_and_plan(&mut core, &plant, &action(1, plant.now_ns, ActionKind::PickPlace));
+        let (mut core, mut plant) = started();
         run(&mut core, &mut plant, 800, true, |_, _| false);
         core.heartbeat(SRC, 9, plant.now_ns);
         let c = core.step(&plant.st, true, plant.now_ns);
@@ -729,9 +733,7 @@ mod tests {
 
     #[test]
     fn a_protective_stop_fails_the_action_and_refuses_the_next() {
-        let (mut core, mut plant) = (ServoCore::new(model(), cfg()), Plant::new());
-        core.heartbeat(SRC, 7, plant.now_ns);
-        offer_and_plan(&mut core, &plant, &action(1, plant.now_ns, ActionKind::PickPlace));
+        let (mut core, mut plant) = started();
         run(&mut core, &mut plant, 600, true, |_, _| false);
         plant.st.safety_mode = 3;
         plant.st.qd_rad_s = [0.0; 6];
@@ -742,10 +744,8 @@ mod tests {
         assert_eq!(core.phase(), ExecPhase::Holding);
         let mut r = action(2, plant.now_ns, ActionKind::Recover);
         r.header.t_capture_ns = plant.now_ns;
-        match core.offer(&r, Some(&plant.st), plant.now_ns) {
-            Offer::Answer(a) => assert_eq!(a.reason, ExecReason::ProtectiveStop),
-            o => panic!("{o:?}"),
-        }
+        let a = answered(core.offer(&r, Some(&plant.st), plant.now_ns));
+        assert_eq!(a.reason, ExecReason::ProtectiveStop);
     }
 
     #[test]
@@ -777,9 +777,7 @@ mod tests {
 
     #[test]
     fn a_lost_link_fails_the_action_and_holds_off_the_pose_and_a_plan_arriving_late_is_dropped() {
-        let (mut core, mut plant) = (ServoCore::new(model(), cfg()), Plant::new());
-        core.heartbeat(SRC, 7, plant.now_ns);
-        offer_and_plan(&mut core, &plant, &action(1, plant.now_ns, ActionKind::PickPlace));
+        let (mut core, mut plant) = started();
         run(&mut core, &mut plant, 700, true, |_, _| false);
         core.link_lost();
         assert_eq!((core.last().outcome, core.last().reason), (ExecOutcome::Failed, ExecReason::RtdeLost));
@@ -809,20 +807,16 @@ mod tests {
         core.resume(4, 3, Some(q_obs()));
         let c = core.step(&plant.st, true, plant.now_ns);
         assert_eq!((c.cmd.cmd, core.phase()), (reg::CMD_HOLD, ExecPhase::Holding));
-        match core.offer(&action(4, plant.now_ns, ActionKind::Recover), Some(&plant.st), plant.now_ns) {
-            Offer::Answer(a) => assert_eq!(a.reason, ExecReason::StaleSeq),
-            o => panic!("{o:?}"),
-        }
+        let a = answered(core.offer(&action(4, plant.now_ns, ActionKind::Recover), Some(&plant.st), plant.now_ns));
+        assert_eq!(a.reason, ExecReason::StaleSeq);
         // Already at the pose (killed before the arm moved): idle at once.
         let (mut core, plant) = (ServoCore::new(model(), cfg()), Plant::new());
         core.resume(4, 3, Some(q_obs()));
         core.step(&plant.st, true, plant.now_ns);
         assert!(core.idle());
         // A recovery asked of an idle servo has nothing to do: done at once.
-        match core.offer(&action(5, plant.now_ns, ActionKind::Recover), Some(&plant.st), plant.now_ns) {
-            Offer::Answer(a) => assert_eq!((a.seq, a.outcome), (5, ExecOutcome::Done)),
-            o => panic!("{o:?}"),
-        }
+        let a = answered(core.offer(&action(5, plant.now_ns, ActionKind::Recover), Some(&plant.st), plant.now_ns));
+        assert_eq!((a.seq, a.outcome), (5, ExecOutcome::Done));
         assert_eq!(core.last_completed(), 5);
     }
 
