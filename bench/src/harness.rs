@@ -334,6 +334,12 @@ pub fn guard(current: &[Ratio], baseline: &Baseline, baseline_path: &str, factor
             continue;
         }
         match baseline.ratios.iter().find(|b| b.stage == r.stage && b.peer == r.peer) {
+            // A baseline ratio that was itself not guarded (a side below the floor then) is no
+            // yardstick: a current side just above the floor would be compared with clock noise.
+            Some(b) if !b.guarded => {
+                let why = b.unguarded.clone().unwrap_or_else(|| format!("a p50 below {GUARD_FLOOR_NS} ns in the baseline"));
+                unguarded.push(format!("{} / {} ({why})", r.stage, r.peer));
+            }
             Some(b) => {
                 let change = r.ratio_p50 / b.ratio_p50;
                 checks.push(Check {
@@ -625,6 +631,12 @@ mod tests {
         // A ratio at the timer floor is reported, not guarded.
         let g = guard(&[Ratio { stage: "a".into(), peer: "p".into(), ratio_p50: 50.0, guarded: false, rounds: vec![], unguarded: None }], &b, "base.json", GUARD_FACTOR);
         assert!(g.flagged().is_empty() && g.checks.is_empty() && g.unguarded.len() == 1);
+        // A ratio whose baseline sat at the floor is reported, not guarded, even when the current
+        // run's sides are above it.
+        let floor = baseline(vec![Ratio { stage: "a".into(), peer: "p".into(), ratio_p50: 0.001, guarded: false, rounds: vec![], unguarded: None }]);
+        let g = guard(&[Ratio { stage: "a".into(), peer: "p".into(), ratio_p50: 0.003, guarded: true, rounds: vec![], unguarded: None }], &floor, "base.json", GUARD_FACTOR);
+        assert!(g.flagged().is_empty() && g.checks.is_empty(), "{:?}", g.checks);
+        assert_eq!(g.unguarded, vec![format!("a / p (a p50 below {GUARD_FLOOR_NS} ns in the baseline)")]);
         // A NaN ratio (a broken measurement) is flagged, never passed.
         let g = guard(&[Ratio { stage: "b".into(), peer: "p".into(), ratio_p50: f64::NAN, guarded: true, rounds: vec![], unguarded: None }], &b, "base.json", GUARD_FACTOR);
         assert_eq!(g.flagged().len(), 1);

@@ -555,7 +555,8 @@ fn ms(a: u64, b: u64) -> f64 {
     (b as f64 - a as f64) * 1e-6
 }
 
-/// Long servo cycles in [from, to] and of those the ones inside a probe-seen stall.
+/// Long servo cycles in [from, to] and of those the machine's (the servo's cause for each: a
+/// probe-seen stall, descheduled, not run; not blocked or running itself).
 fn servo_cycles(set_dir: &Path, from: u64, to: u64) -> Option<(usize, usize)> {
     let mut found = None;
     for e in std::fs::read_dir(set_dir).ok()?.flatten() {
@@ -565,9 +566,16 @@ fn servo_cycles(set_dir: &Path, from: u64, to: u64) -> Option<(usize, usize)> {
         }
         let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(e.path()).ok()?).ok()?;
         let pairs = |k: &str| -> Vec<(u64, u64)> { v[k].as_array().map(|a| a.iter().filter_map(|p| Some((p[0].as_u64()?, p[1].as_u64()?))).collect()).unwrap_or_default() };
-        let cycles: Vec<(u64, u64)> = pairs("cycles").into_iter().filter(|c| c.1 >= from && c.0 <= to).collect();
+        let causes: Vec<&str> = v["causes"].as_array().map(|a| a.iter().map(|c| c.as_str().unwrap_or("")).collect()).unwrap_or_default();
+        let all = pairs("cycles");
+        let inside: Vec<usize> = (0..all.len()).filter(|&i| all[i].1 >= from && all[i].0 <= to).collect();
         let gaps = pairs("gaps");
-        let stalled = cycles.iter().filter(|c| gaps.iter().any(|g| g.0 <= c.1 && g.1 >= c.0)).count();
+        let machine = |i: usize| match causes.get(i) {
+            Some(c) => !matches!(*c, "blocked" | "ran"),
+            None => gaps.iter().any(|g| g.0 <= all[i].1 && g.1 >= all[i].0),
+        };
+        let cycles = &inside;
+        let stalled = inside.iter().filter(|&&i| machine(i)).count();
         let (n, s) = found.unwrap_or((0, 0));
         found = Some((n + cycles.len(), s + stalled));
     }
@@ -877,7 +885,7 @@ fn judge(r: &mut RunResult, fault: Fault, seen: &Seen, set: &Set, pid: Option<u3
             // A burst of the servo's own: more than a few cycles over the period that no
             // machine stall explains.
             if n - stalled > 3 && fault != Fault::RtdeCut {
-                r.failures.push(format!("{} servo cycles over the period within 5 s of the fault, {stalled} of them machine stalls", n));
+                r.failures.push(format!("{} servo cycles over the period within 5 s of the fault, {stalled} of them the machine's (their causes in servo_cycles.<pid>.json)", n));
             }
         } else if fault != Fault::Kill(Target::Launcher) {
             r.notes.push("no servo_cycles file (the servo did not stop cleanly)".into());
@@ -1160,14 +1168,14 @@ fn report_md(results: &[RunResult], faults: &[Fault], opts: &FaultsOptions, took
     let mut md = String::new();
     md.push_str("# hitch faults\n\n");
     md.push_str(&format!(
-        "Command: `{}`. {} runs per fault, seeds {}…, config {}, {:.1} min. Times are ms from the fault: p50 / p95 / max over the runs. \"Still\": every joint under {STILL_RAD_S} rad/s over ≥ 100 ms of consecutive RTDE packages, seen by an RTDE client of this tool. \"Long cycles\": the servo's cycles over its 2 ms period within 5 s of the fault, and (after the slash) those a probe thread saw the machine stall at the same moment.\n\n",
+        "Command: `{}`. {} runs per fault, seeds {}…, config {}, {:.1} min. Times are ms from the fault: p50 / p95 / max over the runs. \"Still\": every joint under {STILL_RAD_S} rad/s over ≥ 100 ms of consecutive RTDE packages, seen by an RTDE client of this tool. \"Long cycles\": the servo's cycles over its 2 ms period within 5 s of the fault, and (in brackets) those that were the machine's, not the servo's own (the servo's cause for each: a probe-seen stall, descheduled or not run).\n\n",
         std::env::args().collect::<Vec<_>>().join(" "),
         opts.runs,
         opts.seed,
         opts.config.display(),
         took.as_secs_f64() / 60.0
     ));
-    md.push_str("| fault | expected | passed | moving at fault | still after | recovered after | next action after | restarted after | hung killed after | long cycles (stalls) | /dev/shm clean | failures |\n|---|---|---|---|---|---|---|---|---|---|---|---|\n");
+    md.push_str("| fault | expected | passed | moving at fault | still after | recovered after | next action after | restarted after | hung killed after | long cycles (the machine's) | /dev/shm clean | failures |\n|---|---|---|---|---|---|---|---|---|---|---|---|\n");
     for f in faults {
         let rs: Vec<&RunResult> = results.iter().filter(|r| r.fault == f.name()).collect();
         if rs.is_empty() {

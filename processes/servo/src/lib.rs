@@ -307,10 +307,11 @@ fn run_robot(
     let mut connect_started_ns = 0u64;
     // The plan being computed off the loop (an accepted action or recovery), and when it began.
     let mut planning: Option<(std::thread::JoinHandle<Result<robot::Execution, robot::LinkError>>, u64)> = None;
-    // Cycles over the period, and the gaps a probe thread on another CPU saw: a long cycle
-    // inside a gap was the machine's stall, not the servo's (written at exit).
-    let long_cycles = stall_probe::IntervalLog::default();
-    let probe = stall_probe::Probe::start(200_000, 1_000_000, cfg.rt.cpus.clone()).ok();
+    // Cycles over the period, and the gaps a probe thread on the loop's CPU, above the loop's
+    // priority, saw: a long cycle inside a gap was the CPU's stall, not the servo's (written at
+    // exit). Steps of 250 µs; a wake-up 500 µs late is a gap.
+    let long_cycles = stall_probe::CycleLog::default();
+    let probe = stall_probe::Probe::start(250_000, 500_000, stall_probe::current_fifo_priority()).ok();
     // The loop's CPUs, for its helper threads (an Arc: handing it over copies no list).
     let loop_cpus: std::sync::Arc<[usize]> = cfg.rt.cpus.clone().into();
     let robot_host: std::sync::Arc<str> = cfg.robot_host.as_str().into();
@@ -368,6 +369,7 @@ fn run_robot(
             }
         };
         cycle += 1;
+        let used_at_wake = stall_probe::ThreadUsage::now();
         let now = monotonic_ns();
         while let Some(h) = hb_sub.receive()? {
             core.heartbeat(h.header.source as usize, h.header.incarnation, now);
@@ -525,28 +527,62 @@ fn run_robot(
         let end_ns = monotonic_ns();
         hist.record(st_cycle, end_ns.saturating_sub(woke_ns));
         if end_ns.saturating_sub(woke_ns) > period_ns {
-            long_cycles.push(woke_ns, end_ns);
+            long_cycles.push(woke_ns, end_ns, stall_probe::ThreadUsage::now().since(used_at_wake));
         }
         if flush.due(now) {
             hist.hand_over();
         }
     }
     if let Some(p) = probe {
-        let (cycles, gaps) = (long_cycles.snapshot(), p.gaps.snapshot());
+        // Each long cycle's cause: what the loop's thread did over it and the probe's gaps.
+        let (kept, mut gaps) = (long_cycles.snapshot(), p.gaps.snapshot());
+        gaps.sort_unstable();
+        let causes: Vec<stall_probe::CycleCause> = kept.iter().map(|&(c, u)| stall_probe::CycleCause::of(c, u, &gaps)).collect();
+        let count = |c: stall_probe::CycleCause| causes.iter().filter(|&&x| x == c).count();
+        let own = causes.iter().filter(|c| c.own()).count();
+        let cycles: Vec<(u64, u64)> = kept.iter().map(|&(c, _)| c).collect();
         let stalled = stall_probe::matched(&cycles, &gaps, 0);
+        use stall_probe::CycleCause as C;
         let v = serde_json::json!({
             "cycles_over_period": long_cycles.total(),
-            "kept": cycles.len(),
+            "kept": kept.len(),
             "during_a_probe_gap": stalled,
-            "servo_own": cycles.len() - stalled,
-            "probe_gaps_over_1ms": p.gaps.total(),
+            "servo_own": own,
+            "by_cause": {
+                "blocked": count(C::Blocked),
+                "probe_gap": count(C::ProbeGap),
+                "descheduled": count(C::Descheduled),
+                "not_run": count(C::NotRun),
+                "ran": count(C::Ran),
+            },
+            "probe_gaps": p.gaps.total(),
+            "probe_gap_ns": p.gap_ns,
+            "probe_step_ns": p.step_ns,
+            "probe_fifo_priority": p.fifo_priority,
             "period_ns": period_ns,
-            // CLOCK_MONOTONIC [start, end] ns of each kept long cycle and probe gap: a tool
+            // CLOCK_MONOTONIC [start, end] ns of each kept long cycle (with its cause, the
+            // thread's CPU ns and voluntary/involuntary switches over it) and probe gap: a tool
             // can window them (hitch faults counts those around each fault).
             "cycles": cycles,
+            "causes": causes.iter().map(|c| c.name()).collect::<Vec<_>>(),
+            "cycle_usage": kept.iter().map(|&(_, u)| [u.cpu_ns, u.voluntary, u.involuntary]).collect::<Vec<_>>(),
             "gaps": gaps,
         });
-        eprintln!("hitch-servo: cycles over {} ms: {} ({} during a machine stall the probe saw, {} the servo's own); probe gaps > 1 ms: {}", period_ns / 1_000_000, long_cycles.total(), stalled, cycles.len() - stalled, p.gaps.total());
+        eprintln!(
+            "hitch-servo: cycles over {} ms: {} — {} the servo's own (blocked {}, ran {}), {} the machine's (probe gap {}, descheduled {}, not run {}); probe gaps > {} µs: {} (probe SCHED_FIFO {:?})",
+            period_ns / 1_000_000,
+            long_cycles.total(),
+            own,
+            count(C::Blocked),
+            count(C::Ran),
+            kept.len() - own,
+            count(C::ProbeGap),
+            count(C::Descheduled),
+            count(C::NotRun),
+            p.gap_ns / 1_000,
+            p.gaps.total(),
+            p.fifo_priority
+        );
         if let Some(d) = &ctx.run_dir {
             let _ = std::fs::write(d.join(format!("servo_cycles.{}.json", std::process::id())), v.to_string());
         }
