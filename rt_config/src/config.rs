@@ -1076,9 +1076,28 @@ rate_hz = 500
     #[test]
     fn shipped_configs_are_valid() {
         let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
-        for name in ["configs/sim.toml", "configs/robot.toml"] {
+        for name in ["configs/sim.toml", "configs/robot.toml", "configs/sim_clear_view.toml"] {
             Config::load(&root.join(name)).unwrap_or_else(|e| panic!("{name}: {e}"));
         }
+    }
+
+    #[test]
+    fn the_clear_view_scenario_is_the_default_but_for_its_observation_pose_and_place_cells() {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+        let default = Config::load(&root.join("configs/sim.toml")).unwrap();
+        let mut clear = Config::load(&root.join("configs/sim_clear_view.toml")).unwrap();
+        assert_ne!(clear.sim.q_initial_rad, default.sim.q_initial_rad);
+        // The same 64 px margin round the image, in smaller cells.
+        let (c, d) = (&clear.policy, &default.policy);
+        assert_eq!(c.place_origin_px, d.place_origin_px);
+        for i in 0..2 {
+            let covered = |p: &PolicyConfig| p.place_cells[i] as f64 * p.place_cell_px;
+            assert!(covered(c) >= covered(d) && covered(c) < covered(d) + c.place_cell_px, "axis {i}");
+        }
+        clear.sim.q_initial_rad = default.sim.q_initial_rad;
+        clear.policy.place_cell_px = default.policy.place_cell_px;
+        clear.policy.place_cells = default.policy.place_cells;
+        assert_eq!(clear, default);
     }
 
     #[test]
