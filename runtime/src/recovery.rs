@@ -31,6 +31,33 @@ pub enum RecoveryPoll {
     ServoRestarted,
 }
 
+/// What a source does after one poll of its recovery.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Then {
+    Pending,
+    /// Wait for the servo's settle: after the recovery's seq when it is done, afresh (None) when
+    /// it was turned down or another servo answers.
+    WaitSettled(Option<u64>),
+    /// The episode stops, for this reason.
+    Stop(String),
+}
+
+impl RecoveryPoll {
+    /// The next step of the source `source` (`hitch-<source>` in its log line for a refusal).
+    pub fn then(self, source: &str) -> Then {
+        match self {
+            RecoveryPoll::Pending => Then::Pending,
+            RecoveryPoll::Done(seq) => Then::WaitSettled(Some(seq)),
+            RecoveryPoll::Refused(why) => {
+                eprintln!("hitch-{source}: {why}: asking again once the servo holds");
+                Then::WaitSettled(None)
+            }
+            RecoveryPoll::ServoRestarted => Then::WaitSettled(None),
+            RecoveryPoll::GiveUp(why) => Then::Stop(why),
+        }
+    }
+}
+
 impl Recovery {
     /// Asks for a recovery when `status` (published after `t_start_ns`) says the servo holds;
     /// the seq continues after whatever the servo handled.
@@ -75,6 +102,15 @@ mod tests {
         s.outcome = outcome as u32;
         s.header.incarnation = inc;
         s
+    }
+
+    #[test]
+    fn each_outcome_leads_a_source_to_one_next_step() {
+        assert_eq!(RecoveryPoll::Pending.then("t"), Then::Pending);
+        assert_eq!(RecoveryPoll::Done(7).then("t"), Then::WaitSettled(Some(7)));
+        assert_eq!(RecoveryPoll::Refused("link down".into()).then("t"), Then::WaitSettled(None));
+        assert_eq!(RecoveryPoll::ServoRestarted.then("t"), Then::WaitSettled(None));
+        assert_eq!(RecoveryPoll::GiveUp("no outcome".into()).then("t"), Then::Stop("no outcome".into()));
     }
 
     #[test]

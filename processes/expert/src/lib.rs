@@ -26,7 +26,7 @@ use hitch_demos::expert::{diagram, Expert, ExpertParams, RopeView};
 use hitch_runtime::Context;
 use rt_config::clock::monotonic_ns;
 use serde::Serialize;
-use hitch_runtime::recovery::{Recovery, RecoveryPoll};
+use hitch_runtime::recovery::{Recovery, Then};
 use shared_types::{services, ActionStatus, ActionV2, ExecOutcome, ExecutionStatusV2, HealthState, KeypointSetV2, KeypointStatus, SimGroundTruthV2};
 use std::time::Duration;
 
@@ -244,22 +244,17 @@ pub fn run(ctx: &mut Context) -> anyhow::Result<()> {
                 eprintln!("hitch-expert: action {published_seq} ({}) from keypoint set {}", a.phase.name(), kp.header.seq);
                 state = State::Executing { seq: published_seq, t_ns: monotonic_ns(), servo: es.map_or(0, |s| s.header.incarnation) };
             }
-            State::Recovering(r) => match r.poll(es.as_ref(), now, timeout_ns, &mut recovery_refusals) {
-                RecoveryPoll::Pending => {}
-                RecoveryPoll::Done(seq) => {
+            State::Recovering(r) => match r.poll(es.as_ref(), now, timeout_ns, &mut recovery_refusals).then("expert") {
+                Then::Pending => {}
+                Then::WaitSettled(after_seq) => {
+                    if after_seq.is_some() {
                         // The rope as it lies after the interruption: the expert takes it over.
                         expert = None;
                         resumed = true;
-                    state = State::WaitSettled { after_seq: Some(seq) };
+                    }
+                    state = State::WaitSettled { after_seq };
                 }
-                // Turned down for now (the link is down, the arm not yet at rest): asked again
-                // once the servo holds again.
-                RecoveryPoll::Refused(why) => {
-                    eprintln!("hitch-expert: {why}: asking again once the servo holds");
-                    state = State::WaitSettled { after_seq: None };
-                }
-                RecoveryPoll::ServoRestarted => state = State::WaitSettled { after_seq: None },
-                RecoveryPoll::GiveUp(why) => {
+                Then::Stop(why) => {
                     stop = Some(why);
                     break true;
                 }

@@ -28,7 +28,7 @@ use hitch_policy::{ActionSpace, Camera};
 use hitch_runtime::Context;
 use rt_config::clock::monotonic_ns;
 use serde::Serialize;
-use hitch_runtime::recovery::{Recovery, RecoveryPoll};
+use hitch_runtime::recovery::{Recovery, Then};
 use shared_types::{services, ActionStatus, ActionV2, ExecOutcome, ExecutionStatusV2, HealthState, KeypointSetV2, KeypointStatus, RgbdFrameV2};
 use std::path::{Path, PathBuf};
 use std::time::Duration;
@@ -492,19 +492,10 @@ pub fn run(ctx: &mut Context) -> anyhow::Result<()> {
                     }
                 }
             }
-            State::Recovering(r) => match r.poll(es.as_ref(), now, cfg.action_timeout_ms * 1_000_000, &mut recovery_refusals) {
-                RecoveryPoll::Pending => {}
-                RecoveryPoll::Done(seq) => {
-                    state = State::WaitSettled { after_seq: Some(seq) };
-                }
-                // Turned down for now (the link is down, the arm not yet at rest): asked again
-                // once the servo holds again.
-                RecoveryPoll::Refused(why) => {
-                    eprintln!("hitch-inference: {why}: asking again once the servo holds");
-                    state = State::WaitSettled { after_seq: None };
-                }
-                RecoveryPoll::ServoRestarted => state = State::WaitSettled { after_seq: None },
-                RecoveryPoll::GiveUp(why) => {
+            State::Recovering(r) => match r.poll(es.as_ref(), now, cfg.action_timeout_ms * 1_000_000, &mut recovery_refusals).then("inference") {
+                Then::Pending => {}
+                Then::WaitSettled(after_seq) => state = State::WaitSettled { after_seq },
+                Then::Stop(why) => {
                     stop = Some(why);
                     break true;
                 }
